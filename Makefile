@@ -1,0 +1,43 @@
+# Two commands: `make run` and `make test`. Both set up .venv from the project's own files.
+PYTHON ?= python3.11
+VENV   := .venv
+PY     := $(VENV)/bin/python
+PIP    := $(PY) -m pip
+ARGS   ?=
+
+.PHONY: run test install install-test chromium bench clean
+
+$(PY):
+	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
+	$(PIP) install --upgrade pip
+
+# Runtime install (the Dockerfile calls `make install` too, so CI exercises the same command).
+$(VENV)/.installed: pyproject.toml | $(PY)
+	$(PIP) install -e .
+	touch $@
+
+$(VENV)/.installed-test: pyproject.toml $(VENV)/.installed
+	$(PIP) install -e '.[test]'
+	touch $@
+
+install: $(VENV)/.installed
+install-test: $(VENV)/.installed-test
+
+# Debian's chromium for the browser tests (never `playwright install`).
+chromium:
+	@if [ -x /usr/bin/chromium ]; then :; \
+	elif [ "$$(id -u)" = 0 ]; then \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; \
+	else echo "Debian's chromium is missing: run 'sudo apt-get install chromium'"; exit 1; fi
+
+run: install
+	$(VENV)/bin/needle-console run $(ARGS)
+
+test: install-test chromium
+	$(PY) -m pytest $(ARGS)
+
+bench: install-test
+	$(PY) benchmarks/loop.py --json benchmarks/results/loop.json
+
+clean:
+	rm -rf $(VENV) .pytest_cache .hypothesis

@@ -1,0 +1,1 @@
+"""HTTP/WebSocket API (the only place FastAPI is imported)."""

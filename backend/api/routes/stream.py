@@ -1,0 +1,46 @@
+"""WS /api/stream: hello, then display frames (<= frame rate) and every event, as typed JSON."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
+
+from backend import __version__
+from backend.api.schemas import HelloMsg
+from backend.api.stream import StreamClient
+from backend.types import DISPLAY_CHANNELS
+
+router = APIRouter(prefix="/api", tags=["stream"])
+BACKFILL_EVENTS = 50
+
+
+@router.websocket("/stream")
+async def stream(ws: WebSocket) -> None:
+    rt = ws.app.state.runtime
+    header = ws.headers.get("authorization", "")
+    token = ws.query_params.get("token") or (header[7:] if header.lower().startswith("bearer ") else None)
+    role = rt.tokens.primary_role(token)
+    if role is None:
+        await ws.close(code=status.WS_1008_POLICY_VIOLATION, reason="missing or invalid token")
+        return
+    await ws.accept()
+    s = rt.settings
+    hello = HelloMsg(
+        version=__version__, role=role.value, dt_s=s.loop.dt_s, bucket_samples=s.api.bucket_samples,
+        frame_rate_hz=s.api.frame_rate_hz, channels=list(DISPLAY_CHANNELS),
+        tissue_surface_pos_m=s.tissue.surface_pos_m, tissue_thickness_m=s.tissue.thickness_m,
+        stroke_m=s.device.stroke_m, tip_to_shaft_m=s.tissue.tip_to_shaft_m,
+    )
+    client = StreamClient()
+    rt.hub.clients.add(client)
+    try:
+        await ws.send_text(hello.model_dump_json())
+        # Backfill recent events so a client that joins late sees the alarm state and last presses.
+        for ev in list(rt.hub.recent_events)[-BACKFILL_EVENTS:]:
+            await ws.send_text(ev.model_dump_json())
+        while True:
+            for msg in await client.next_messages():
+                await ws.send_text(msg.model_dump_json())
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        rt.hub.clients.discard(client)

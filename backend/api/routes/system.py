@@ -1,0 +1,68 @@
+"""Health, state and the published wire schema."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from fastapi import APIRouter, Depends
+from fastapi.responses import JSONResponse
+
+from backend import __version__
+from backend.api.auth import Role
+from backend.api.deps import Runtime, get_runtime, require
+from backend.api.schemas import Health, LoopStatsModel, SafetyModel, State, StreamEnvelope
+from backend.api.stream import SAFETY_LABELS
+from backend.types import ALARM_MESSAGES, PHASE_LABELS, AlarmCode, FeedbackMode, Phase, SafetyState
+
+router = APIRouter(prefix="/api", tags=["system"])
+
+HEARTBEAT_MAX_AGE_S = 1.0
+
+
+def loop_stats(rt: Runtime) -> LoopStatsModel:
+    return LoopStatsModel(**dataclasses.asdict(rt.loop.stats()))
+
+
+@router.get("/health", response_model=Health, responses={503: {"model": Health}})
+def health(rt: Runtime = Depends(get_runtime)) -> JSONResponse:
+    st = rt.loop.stats()
+    if st.running and st.heartbeat_age_s < HEARTBEAT_MAX_AGE_S:
+        status = "ok"
+    elif rt.loop.alive:
+        status = "starting"
+    else:
+        status = "down"
+    body = Health(status=status, loop_running=st.running, heartbeat_age_s=st.heartbeat_age_s, version=__version__)
+    return JSONResponse(body.model_dump(), status_code=200 if status == "ok" else 503)
+
+
+@router.get("/state", response_model=State)
+def state(rt: Runtime = Depends(get_runtime), _: Role = Depends(require(Role.OPERATOR))) -> State:
+    row = rt.hub.latest_row()
+    stats = loop_stats(rt)
+    if row is None:
+        return State(loop_time_s=0.0, seq=0, pos_m=0.0, tip_depth_m=0.0, tip_force_n=0.0, shaft_force_n=0.0,
+                     hand_force_n=0.0, actuator_force_n=0.0, phase="air", mode=rt.settings.controller.mode,
+                     alpha=rt.settings.controller.alpha, safety=SafetyModel(state="normal"), loop=stats,
+                     presses=rt.hub.presses)
+    safety_state = SafetyState(int(row["safety"]))
+    alarm = rt.hub.active_alarm if safety_state != SafetyState.NORMAL else None
+    return State(
+        loop_time_s=float(row["t_s"]), seq=int(row["seq"]), pos_m=float(row["pos_m"]),
+        tip_depth_m=float(row["tip_depth_m"]), tip_force_n=float(row["tip_force_n"]),
+        shaft_force_n=float(row["shaft_force_n"]), hand_force_n=float(row["hand_force_n"]),
+        actuator_force_n=float(row["actuator_force_n"]), phase=PHASE_LABELS[Phase(int(row["phase"]))],
+        mode=FeedbackMode(int(row["mode"])).label, alpha=float(row["alpha"]),
+        safety=SafetyModel(state=SAFETY_LABELS[safety_state], alarm=alarm.name if alarm else None,
+                           alarm_message=ALARM_MESSAGES.get(alarm) if alarm else None),
+        loop=stats, presses=rt.hub.presses,
+    )
+
+
+@router.get("/schema")
+def schema() -> dict:
+    """JSON Schema of every stream message (the console and static pages read these shapes)."""
+    return StreamEnvelope.model_json_schema()
+
+
+__all__ = ["router", "AlarmCode"]

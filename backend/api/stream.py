@@ -1,0 +1,234 @@
+"""Telemetry fan-out: reads the shared-memory rings, builds display frames and events, feeds clients.
+
+One pump task polls the rings (events at ~100 Hz so command acknowledgements are quick,
+display frames at `frame_rate_hz`). Frames are decimated with min/max per bucket so a
+5 ms spike is never averaged away. Every client has its own bounded queue: a slow client
+has its stale frames dropped (it is told how many), never slows the others or the loop;
+events are never thinned.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from backend import __version__
+from backend.api.schemas import ChannelBuckets, EventMsg, FrameMsg, SampleView
+from backend.runtime.ring import Telemetry
+from backend.types import (
+    ALARM_MESSAGES, ALARM_PRIORITY, DISPLAY_CHANNELS, PHASE_LABELS, REJECT_MESSAGES, AlarmCode, EventKind,
+    FeedbackMode, Phase, RejectReason, SafetyState,
+)
+
+_PRIORITY = {3: "high", 2: "medium", 1: "low"}
+SAFETY_LABELS = {SafetyState.NORMAL: "normal", SafetyState.STOPPING: "stopping", SafetyState.SAFE: "safe"}
+
+
+def decimate(values: np.ndarray, bucket: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Min and max of `values` (shape (n,)) over consecutive buckets of `bucket` samples.
+
+    Returns (starts, mins, maxs): index of each bucket's first sample and the extremes;
+    the last bucket may be shorter. Every sample belongs to exactly one bucket.
+    """
+    n = values.shape[0]
+    starts = np.arange(0, n, bucket)
+    if n == 0:
+        return starts, values[:0], values[:0]
+    return starts, np.minimum.reduceat(values, starts), np.maximum.reduceat(values, starts)
+
+
+def sample_view(row: np.void) -> SampleView:
+    return SampleView(
+        seq=int(row["seq"]), t_s=float(row["t_s"]), pos_m=float(row["pos_m"]), vel_mps=float(row["vel_mps"]),
+        tip_depth_m=float(row["tip_depth_m"]), tip_force_n=float(row["tip_force_n"]),
+        shaft_force_n=float(row["shaft_force_n"]), hand_force_n=float(row["hand_force_n"]),
+        actuator_force_n=float(row["actuator_force_n"]), command_force_n=float(row["command_force_n"]),
+        phase=PHASE_LABELS[Phase(int(row["phase"]))], safety=SAFETY_LABELS[SafetyState(int(row["safety"]))],
+        mode=FeedbackMode(int(row["mode"])).label, alpha=float(row["alpha"]),
+    )
+
+
+def event_msg(row: np.void) -> EventMsg:
+    """Translate one EVENT_DTYPE row into its wire message (labels and messages from codes)."""
+    kind = EventKind(int(row["kind"]))
+    code = int(row["code"])
+    priority = None
+    message = ""
+    label = ""
+    if kind == EventKind.PHASE:
+        label = PHASE_LABELS[Phase(code)]
+        message = f"phase {label}"
+    elif kind in (EventKind.ALARM, EventKind.ESTOP):
+        alarm = AlarmCode(code)
+        label = alarm.name
+        priority = _PRIORITY[ALARM_PRIORITY.get(alarm, 3)]
+        message = ALARM_MESSAGES.get(alarm, alarm.name)
+    elif kind == EventKind.CONTROL:
+        label = FeedbackMode(code).label
+        message = f"feedback {label}, alpha {float(row['value']):g}"
+    elif kind == EventKind.REJECTED:
+        reason = RejectReason(code)
+        label = reason.name
+        message = REJECT_MESSAGES[reason]
+    elif kind == EventKind.PRESS:
+        label = "membrane-detected"
+        message = f"membrane detected at depth {float(row['tip_depth_m']) * 1e3:.2f} mm"
+    elif kind == EventKind.ALARM_ACK:
+        label = "acknowledged"
+        message = "alarm acknowledged; control resumed"
+    elif kind == EventKind.LOOP_STARTED:
+        label = "loop-started"
+        message = "control loop started"
+    return EventMsg(
+        seq=int(row["seq"]), kind=kind.name.lower(), label=label, t_s=float(row["t_s"]),
+        sample_seq=int(row["sample_seq"]), pos_m=float(row["pos_m"]), tip_depth_m=float(row["tip_depth_m"]),
+        value=float(row["value"]), priority=priority, message=message, cmd_id=int(row["cmd_id"]),
+    )
+
+
+def build_frame(rows: np.ndarray, bucket: int, lost: int, dropped: int = 0) -> FrameMsg:
+    """One display frame covering every row of `rows` (contiguous samples, len >= 1)."""
+    starts, _, _ = decimate(rows["t_s"], bucket)
+    channels = {}
+    for name in DISPLAY_CHANNELS:
+        _, mins, maxs = decimate(rows[name], bucket)
+        channels[name] = ChannelBuckets(min=mins.tolist(), max=maxs.tolist())
+    return FrameMsg(
+        seq_first=int(rows["seq"][0]), seq_last=int(rows["seq"][-1]), lost=lost, dropped_frames=dropped,
+        bucket_t_s=rows["t_s"][starts].tolist(), channels=channels, last=sample_view(rows[-1]),
+    )
+
+
+@dataclass(eq=False)
+class StreamClient:
+    """Per-client outbox: frames may be dropped when the client lags, events never."""
+
+    max_frames: int = 30
+    frames: collections.deque = field(default_factory=collections.deque)
+    events: collections.deque = field(default_factory=lambda: collections.deque(maxlen=100_000))
+    dropped: int = 0
+    wake: asyncio.Event = field(default_factory=asyncio.Event)
+
+    def put_frame(self, frame: FrameMsg) -> None:
+        if len(self.frames) >= self.max_frames:
+            self.dropped += len(self.frames)
+            self.frames.clear()  # a slow client skips to the latest frame
+        self.frames.append(frame)
+        self.wake.set()
+
+    def put_event(self, event: EventMsg) -> None:
+        self.events.append(event)
+        self.wake.set()
+
+    async def next_messages(self) -> list:
+        await self.wake.wait()
+        self.wake.clear()
+        out: list = []
+        while self.events:
+            out.append(self.events.popleft())
+        dropped, self.dropped = self.dropped, 0
+        while self.frames:
+            f = self.frames.popleft()
+            if dropped:
+                f = f.model_copy(update={"dropped_frames": dropped})
+                dropped = 0
+            out.append(f)
+        return out
+
+
+class TelemetryHub:
+    """Reads the rings for the whole API process; REST handlers and WebSocket clients read from it."""
+
+    def __init__(self, telemetry: Telemetry, *, frame_rate_hz: float, bucket_samples: int) -> None:
+        self.telemetry = telemetry
+        self.frame_period_s = 1.0 / frame_rate_hz
+        self.bucket = bucket_samples
+        self.clients: set[StreamClient] = set()
+        self.recent_events: collections.deque[EventMsg] = collections.deque(maxlen=1000)
+        self.presses = 0
+        self.active_alarm: AlarmCode | None = None
+        self._waiters: dict[int, asyncio.Future] = {}
+        self._cmd_ids = itertools.count(1)
+        self._sample_cursor = telemetry.samples.head
+        self._event_cursor = 0
+        self._pending: list[np.ndarray] = []
+        self._pending_lost = 0
+        self.version = __version__
+
+    def new_cmd_id(self) -> int:
+        return next(self._cmd_ids)
+
+    def expect(self, cmd_id: int) -> asyncio.Future:
+        fut = asyncio.get_running_loop().create_future()
+        self._waiters[cmd_id] = fut
+        return fut
+
+    def forget(self, cmd_id: int) -> None:
+        self._waiters.pop(cmd_id, None)
+
+    def latest_row(self) -> np.void | None:
+        ring = self.telemetry.samples
+        head = ring.head
+        if head == 0:
+            return None
+        return ring.rows[(head - 1) % ring.capacity].copy()
+
+    def poll_events(self) -> None:
+        rows, self._event_cursor, _ = self.telemetry.events.read(self._event_cursor)
+        for row in rows:
+            msg = event_msg(row)
+            kind = int(row["kind"])
+            if kind == EventKind.PRESS:
+                self.presses += 1
+            elif kind in (EventKind.ALARM, EventKind.ESTOP) and self.active_alarm is None:
+                self.active_alarm = AlarmCode(int(row["code"]))
+            elif kind == EventKind.ALARM_ACK:
+                self.active_alarm = None
+            self.recent_events.append(msg)
+            for c in self.clients:
+                c.put_event(msg)
+            fut = self._waiters.pop(msg.cmd_id, None) if msg.cmd_id else None
+            if fut is not None and not fut.done():
+                fut.set_result(msg)
+
+    def poll_samples(self, flush: bool) -> None:
+        rows, self._sample_cursor, lost = self.telemetry.samples.read(self._sample_cursor)
+        if lost:
+            # A gap: flush what we hold so frames stay contiguous, then note the loss.
+            self._flush()
+            self._pending_lost += lost
+        if len(rows):
+            self._pending.append(rows)
+        if flush:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self._pending:
+            return
+        if not self.clients:
+            self._pending = []
+            self._pending_lost = 0
+            return
+        rows = self._pending[0] if len(self._pending) == 1 else np.concatenate(self._pending)
+        self._pending = []
+        frame = build_frame(rows, self.bucket, self._pending_lost)
+        self._pending_lost = 0
+        for c in self.clients:
+            c.put_frame(frame)
+
+    async def run(self) -> None:
+        """Pump forever (cancelled at shutdown)."""
+        loop = asyncio.get_running_loop()
+        next_frame = loop.time()
+        while True:
+            now = loop.time()
+            self.poll_events()
+            flush = now >= next_frame
+            self.poll_samples(flush)
+            if flush:
+                next_frame = max(next_frame + self.frame_period_s, now)
+            await asyncio.sleep(0.01)

@@ -1,0 +1,1 @@
+"""Estimation: insertion phase tracking (and, later, DOB + RLS friction estimation)."""

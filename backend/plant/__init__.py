@@ -1,0 +1,5 @@
+"""Plants: the simulated coaxial needle robot in tissue (and later hardware and replay)."""
+
+from backend.plant.base import Plant, PlantError, make_plant
+
+__all__ = ["Plant", "PlantError", "make_plant"]

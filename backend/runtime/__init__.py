@@ -1,0 +1,1 @@
+"""Runtime: the step kernel, the shared-memory telemetry rings and the real-time loop process."""

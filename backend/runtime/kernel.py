@@ -1,0 +1,108 @@
+"""One step of the pipeline: plant -> safety -> controller -> phase tracker -> ring.
+
+Used by the live loop (which passes the measured lag) and by offline runs (lag 0). The
+kernel owns the only Command object; commands from outside are applied between samples
+through `apply`. No clock, no I/O besides writing the telemetry rings.
+"""
+
+from __future__ import annotations
+
+import math
+
+from backend.config import Settings
+from backend.control.admittance import AdmittanceController
+from backend.control.safety import SafetySupervisor, SafetyTransitionError
+from backend.estimation.phases import PhaseTracker
+from backend.plant.base import Plant
+from backend.runtime.ring import Ring
+from backend.types import ALARM_PRIORITY, AlarmCode, Command, EventKind, FeedbackMode, RejectReason, SafetyState
+
+# Command kinds sent through the loop's queue as (kind, cmd_id, value_a, value_b).
+CMD_PRESS = "press"
+CMD_CONTROL = "control"  # value_a = FeedbackMode, value_b = alpha
+CMD_ESTOP = "estop"
+CMD_ACK = "ack"
+
+
+class Kernel:
+    def __init__(self, settings: Settings, plant: Plant, samples: Ring, events: Ring) -> None:
+        self.settings = settings
+        self.dt_s = settings.loop.dt_s
+        self.plant = plant
+        self.samples = samples
+        self.events = events
+        self.safety = SafetySupervisor(settings.safety, settings.device, self.dt_s)
+        self.ctrl = AdmittanceController(settings.controller, settings.safety)
+        self.phases = PhaseTracker()
+        self.cmd = Command(0.0)
+        self.n = samples.head  # samples written so far (continue a ring after restart)
+        self.event_seq = events.head
+        self.reading = plant.reset(seed=settings.loop.seed)
+        self.ctrl.reset(self.reading.pos_m)
+        self.phase = self.phases.phase
+        self.presses = 0
+
+    def emit(self, kind: int, code: int = 0, value: float = 0.0, cmd_id: int = 0) -> None:
+        r = self.reading
+        self.event_seq += 1
+        self.events.write((self.event_seq, kind, code, r.t_s, self.n, r.pos_m, r.tip_depth_m, value, cmd_id))
+
+    def step(self, lag_s: float = 0.0) -> None:
+        dt = self.dt_s
+        r = self.plant.step(self.cmd, dt)
+        self.reading = r
+        safety = self.safety
+        new_alarm = safety.check(r, lag_s)
+        if new_alarm:
+            self.emit(EventKind.ALARM, new_alarm, ALARM_PRIORITY.get(new_alarm, 3))
+        ctrl = self.ctrl
+        if safety.state == SafetyState.NORMAL:
+            f = ctrl.update(r.hand_force_n, r.tip_force_n, r.shaft_force_n, r.pos_m, dt)
+        else:
+            f = 0.0
+            if math.isfinite(r.pos_m):
+                ctrl.reset(r.pos_m)  # restart from where the needle is once acknowledged
+        self.cmd.force_n = safety.limit(f, r)
+        ph = self.phases.update(r.tip_force_n, r.shaft_force_n, dt)
+        self.n += 1
+        if ph != self.phase:
+            self.phase = ph
+            self.emit(EventKind.PHASE, ph)
+        self.samples.write((
+            self.n, r.t_s, r.pos_m, r.vel_mps, r.tip_depth_m, r.tip_force_n, r.shaft_force_n,
+            r.hand_force_n, r.actuator_force_n, self.cmd.force_n, ctrl.x_d_m, ph, safety.state,
+            ctrl.mode, ctrl.alpha, r.true_tip_force_n, r.true_friction_n, r.true_layer,
+            r.true_membrane_state,
+        ))
+
+    def apply(self, kind: str, cmd_id: int, value_a: float = 0.0, value_b: float = 0.0) -> None:
+        """Apply one command between samples; every command answers with an event carrying cmd_id."""
+        if kind == CMD_PRESS:
+            self.presses += 1
+            self.emit(EventKind.PRESS, 0, float(self.presses), cmd_id)
+        elif kind == CMD_CONTROL:
+            alpha = float(value_b)
+            if not (math.isfinite(alpha) and 1.0 <= alpha <= 40.0) or int(value_a) not in (0, 1):
+                self.emit(EventKind.REJECTED, RejectReason.INVALID_VALUE, 0.0, cmd_id)
+                return
+            r = self.reading
+            mode = FeedbackMode(int(value_a))
+            self.ctrl.set_params(mode, alpha, r.hand_force_n, r.tip_force_n, r.shaft_force_n)
+            self.emit(EventKind.CONTROL, mode, alpha, cmd_id)
+        elif kind == CMD_ESTOP:
+            self.safety.estop()
+            self.emit(EventKind.ESTOP, AlarmCode.ESTOP, ALARM_PRIORITY[AlarmCode.ESTOP], cmd_id)
+        elif kind == CMD_ACK:
+            try:
+                self.safety.acknowledge()
+            except SafetyTransitionError:
+                st = self.safety.state
+                reason = (RejectReason.NOTHING_TO_ACK if st == SafetyState.NORMAL
+                          else RejectReason.STOP_IN_PROGRESS if st == SafetyState.STOPPING
+                          else RejectReason.FAULT_PRESENT)
+                self.emit(EventKind.REJECTED, reason, 0.0, cmd_id)
+                return
+            self.ctrl.reset(self.reading.pos_m)
+            self.emit(EventKind.ALARM_ACK, 0, 0.0, cmd_id)
+        else:
+            self.emit(EventKind.REJECTED, RejectReason.UNKNOWN_COMMAND, 0.0, cmd_id)

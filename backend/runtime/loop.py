@@ -1,0 +1,252 @@
+"""The real-time loop process: fixed-dt catch-up stepping of the kernel, commands between samples.
+
+Catch-up pacing (simulated plant): wake about every `wake_period_s`, run every step whose
+due time has passed, at fixed dt; lag = wall time at the step - the step's due time. The
+loop only writes the shared-memory rings; it never blocks on the web side. It exits on a
+"stop" command or when its parent process dies (no orphans).
+"""
+
+from __future__ import annotations
+
+import gc
+import multiprocessing as mp
+import os
+import queue
+import signal
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+
+from backend.clock import MonotonicClock
+from backend.config import Settings
+from backend.plant import make_plant
+from backend.runtime.kernel import Kernel
+from backend.runtime.ring import Stat, Telemetry
+from backend.types import EventKind
+
+CMD_STOP = "stop"
+
+
+class LoopStartError(RuntimeError):
+    """The loop process did not come up."""
+
+
+def _publish_stats(stats: np.ndarray, now_s: float, kernel: Kernel, steps_due: int, lags: np.ndarray,
+                   costs: np.ndarray, filled: int, overruns: int, lag_max_s: float) -> None:
+    if filled:
+        lw = lags[:filled]
+        cw = costs[:filled]
+        p50, p99 = np.percentile(lw, (50.0, 99.0))
+        c50, c99 = np.percentile(cw, (50.0, 99.0))
+        stats[Stat.LAG_P50_S] = p50
+        stats[Stat.LAG_P99_S] = p99
+        stats[Stat.STEP_US_MEDIAN] = c50 * 1e6
+        stats[Stat.STEP_US_P99] = c99 * 1e6
+    stats[Stat.LAG_MAX_S] = lag_max_s
+    stats[Stat.LOOP_TIME_S] = kernel.reading.t_s
+    stats[Stat.STEPS_RUN] = kernel.n
+    stats[Stat.STEPS_DUE] = steps_due
+    stats[Stat.OVERRUNS] = overruns
+    stats[Stat.LONGEST_STREAK] = kernel.safety.longest_streak
+    stats[Stat.HEARTBEAT_WALL_S] = now_s
+
+
+LOOP_FIFO_PRIORITY = 10
+LOOP_NICE = -10
+
+
+def _raise_priority() -> str:
+    """Give the loop process CPU precedence over the web side and the display (same machine).
+
+    SCHED_FIFO when permitted (root or CAP_SYS_NICE); else a lower niceness; else normal
+    priority with a warning. The loop sleeps every wake, so FIFO cannot starve the machine.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(LOOP_FIFO_PRIORITY))
+        return f"loop process priority: SCHED_FIFO {LOOP_FIFO_PRIORITY}"
+    except (PermissionError, OSError, AttributeError):
+        pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, LOOP_NICE)
+        msg = f"loop process priority: nice {LOOP_NICE} (SCHED_FIFO not permitted)"
+    except (PermissionError, OSError) as exc:
+        msg = f"loop process priority: normal (neither SCHED_FIFO nor nice {LOOP_NICE} permitted: {exc})"
+    print(f"needle-console: warning: {msg}", file=sys.stderr, flush=True)
+    return msg
+
+
+def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp.Event") -> None:
+    """Entry point of the loop process (spawned)."""
+    # The parent owns shutdown: Ctrl-C in a terminal reaches the whole process group.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _raise_priority()
+    cfg = settings.loop
+    tele = Telemetry.attach(shm_name, cfg.ring_samples, cfg.ring_events)
+    plant = make_plant(settings.plant, settings)
+    kernel = Kernel(settings, plant, tele.samples, tele.events)
+    clock = MonotonicClock()
+    stats = tele.stats
+    dt = kernel.dt_s
+    window = cfg.stats_window_steps
+    lags = np.zeros(window)
+    costs = np.zeros(window)
+    filled = 0
+    wi = 0
+    overruns = 0
+    lag_max = 0.0
+    overrun_lag = settings.safety.overrun_lag_s
+    parent = os.getppid()
+    # Warm up before the clock starts: touch every ring page (no page faults mid-loop; no reader
+    # looks before `ready`) and the statistics code path.
+    tele.samples.rows[:] = np.zeros(1, dtype=tele.samples.rows.dtype)
+    tele.events.rows[:] = np.zeros(1, dtype=tele.events.rows.dtype)
+    np.percentile(lags[:16], (50.0, 99.0))
+    # The step allocates only floats (no reference cycles): keep the collector from pausing it.
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+
+    t0 = clock.now_s()
+    stats[Stat.PID] = os.getpid()
+    stats[Stat.STARTED_WALL_S] = t0
+    stats[Stat.RUNNING] = 1.0
+    kernel.emit(EventKind.LOOP_STARTED)
+    _publish_stats(stats, t0, kernel, 0, lags, costs, 0, 0, 0.0)
+    ready.set()
+    steps = 0
+    next_stats = t0 + 0.1
+    next_parent_check = t0 + 0.2
+    now_fn = clock.now_s
+    try:
+        while True:
+            # Commands apply between samples, in arrival order.
+            while True:
+                try:
+                    cmd = commands.get_nowait()
+                except queue.Empty:
+                    break
+                if cmd[0] == CMD_STOP:
+                    return
+                kernel.apply(*cmd)
+            now = now_fn()
+            due = int((now - t0) / dt)
+            while steps < due:
+                ta = now_fn()
+                lag = ta - t0 - (steps + 1) * dt
+                kernel.step(lag)
+                tb = now_fn()
+                steps += 1
+                lags[wi] = lag
+                costs[wi] = tb - ta
+                wi += 1
+                if wi == window:
+                    wi = 0
+                if filled < window:
+                    filled += 1
+                if lag > overrun_lag:
+                    overruns += 1
+                if lag > lag_max:
+                    lag_max = lag
+            if now >= next_stats:
+                _publish_stats(stats, now, kernel, due, lags, costs, filled, overruns, lag_max)
+                next_stats = now + 0.1
+            if now >= next_parent_check:
+                if os.getppid() != parent:
+                    return  # parent died: never leave an orphan driving the plant
+                next_parent_check = now + 0.2
+            rest = t0 + (steps + 1) * dt - now_fn()
+            clock.sleep_s(min(max(rest, 0.0002), cfg.wake_period_s))
+    finally:
+        stats[Stat.RUNNING] = 0.0
+        plant.close()
+        tele.close()
+
+
+@dataclass(frozen=True, slots=True)
+class LoopStats:
+    """Snapshot of the loop statistics (API edge)."""
+
+    running: bool
+    loop_time_s: float
+    steps_run: int
+    steps_due: int
+    lag_ms_p50: float
+    lag_ms_p99: float
+    lag_ms_max: float
+    overruns: int
+    longest_overrun_streak: int
+    step_us_median: float
+    step_us_p99: float
+    heartbeat_age_s: float
+
+
+class LoopProcess:
+    """API-side handle of the loop process: owns the shared memory and the command queue."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        cfg = settings.loop
+        self.telemetry = Telemetry.create(cfg.ring_samples, cfg.ring_events)
+        ctx = mp.get_context("spawn")
+        self._commands = ctx.Queue()
+        self._ready = ctx.Event()
+        self._proc = ctx.Process(
+            target=run_loop,
+            args=(settings, self.telemetry.name, self._commands, self._ready),
+            name="needle-console-loop",
+            daemon=True,
+        )
+        self._clock = MonotonicClock()
+
+    def start(self, timeout_s: float = 30.0) -> None:
+        self._proc.start()
+        if not self._ready.wait(timeout_s):
+            self.stop()
+            raise LoopStartError(f"loop process did not start within {timeout_s:.0f} s")
+
+    def send(self, kind: str, cmd_id: int, value_a: float = 0.0, value_b: float = 0.0) -> None:
+        self._commands.put((kind, cmd_id, value_a, value_b))
+
+    @property
+    def alive(self) -> bool:
+        return self._proc.is_alive()
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid
+
+    def stats(self) -> LoopStats:
+        s = self.telemetry.stats
+        return LoopStats(
+            running=bool(s[Stat.RUNNING]) and self.alive,
+            loop_time_s=float(s[Stat.LOOP_TIME_S]),
+            steps_run=int(s[Stat.STEPS_RUN]),
+            steps_due=int(s[Stat.STEPS_DUE]),
+            lag_ms_p50=float(s[Stat.LAG_P50_S]) * 1e3,
+            lag_ms_p99=float(s[Stat.LAG_P99_S]) * 1e3,
+            lag_ms_max=float(s[Stat.LAG_MAX_S]) * 1e3,
+            overruns=int(s[Stat.OVERRUNS]),
+            longest_overrun_streak=int(s[Stat.LONGEST_STREAK]),
+            step_us_median=float(s[Stat.STEP_US_MEDIAN]),
+            step_us_p99=float(s[Stat.STEP_US_P99]),
+            heartbeat_age_s=max(0.0, self._clock.now_s() - float(s[Stat.HEARTBEAT_WALL_S])),
+        )
+
+    def stop(self, timeout_s: float = 1.5) -> None:
+        """Stop the loop (graceful, then terminate, then kill) and release the shared memory."""
+        if self._proc.is_alive():
+            try:
+                self._commands.put((CMD_STOP, 0, 0.0, 0.0))
+            except (ValueError, OSError):
+                pass
+            self._proc.join(timeout_s)
+            if self._proc.is_alive():
+                self._proc.terminate()
+                self._proc.join(0.5)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join(0.5)
+        self._commands.close()
+        self._commands.join_thread()
+        self.telemetry.close()

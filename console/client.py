@@ -1,0 +1,88 @@
+"""Client of the backend's public API: REST calls and the typed telemetry stream.
+
+The console reads the same wire contract (`backend.api.schemas`, pydantic only) that the
+API writes; it never touches backend internals.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from urllib.parse import urlsplit, urlunsplit
+
+import httpx
+from pydantic import TypeAdapter
+from websockets.sync.client import connect
+
+from backend.api.schemas import PressAck, StreamMsg
+
+_STREAM = TypeAdapter(StreamMsg)
+
+
+class ApiError(RuntimeError):
+    """The backend answered with an error; the message is its `detail`."""
+
+
+class BackendClient:
+    def __init__(self, api_url: str, token: str, timeout_s: float = 3.0) -> None:
+        self.api_url = api_url.rstrip("/")
+        self.token = token
+        self._http = httpx.Client(base_url=self.api_url, timeout=timeout_s,
+                                  headers={"Authorization": f"Bearer {token}"})
+
+    def close(self) -> None:
+        self._http.close()
+
+    def wait_ready(self, timeout_s: float = 60.0, stop: threading.Event | None = None) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and not (stop and stop.is_set()):
+            try:
+                if self._http.get("/api/health").status_code == 200:
+                    return True
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        return False
+
+    def _check(self, resp: httpx.Response) -> dict:
+        if resp.status_code >= 400:
+            try:
+                detail = resp.json().get("detail", resp.text)
+            except ValueError:
+                detail = resp.text
+            raise ApiError(f"{resp.status_code}: {detail}")
+        return resp.json()
+
+    def press(self) -> PressAck:
+        return PressAck.model_validate(self._check(self._http.post("/api/press")))
+
+    def state(self) -> dict:
+        return self._check(self._http.get("/api/state"))
+
+    def stream_url(self) -> str:
+        parts = urlsplit(self.api_url)
+        scheme = "wss" if parts.scheme == "https" else "ws"
+        return urlunsplit((scheme, parts.netloc, parts.path + "/api/stream", f"token={self.token}", ""))
+
+    def follow_stream(self, on_message: Callable[[object], None], stop: threading.Event,
+                      on_status: Callable[[str], None] | None = None) -> None:
+        """Read the stream until `stop` is set, reconnecting with back-off on any failure."""
+        backoff = 0.2
+        while not stop.is_set():
+            try:
+                with connect(self.stream_url(), open_timeout=3.0, max_size=8 * 2**20) as ws:
+                    backoff = 0.2
+                    if on_status:
+                        on_status("connected")
+                    while not stop.is_set():
+                        try:
+                            raw = ws.recv(timeout=0.5)
+                        except TimeoutError:
+                            continue
+                        on_message(_STREAM.validate_json(raw))
+            except Exception as exc:  # noqa: BLE001 - any failure: report and reconnect
+                if on_status:
+                    on_status(f"disconnected ({type(exc).__name__})")
+                stop.wait(backoff)
+                backoff = min(backoff * 2.0, 2.0)

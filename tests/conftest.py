@@ -1,0 +1,90 @@
+"""Shared fixtures: a real `needle-console run` on free loopback ports."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+CLI = Path(sys.executable).parent / "needle-console"
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class RunningConsole:
+    proc: subprocess.Popen
+    api_url: str
+    console_url: str
+    operator_token: str
+    supervisor_token: str
+    log_path: Path
+
+    def headers(self, role: str = "operator") -> dict[str, str]:
+        tok = self.operator_token if role == "operator" else self.supervisor_token
+        return {"Authorization": f"Bearer {tok}"}
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+
+def start_console(tmp_path: Path, *extra: str) -> RunningConsole:
+    api_port, console_port = free_port(), free_port()
+    env = dict(os.environ,
+               NEEDLE_CONSOLE_TOKEN="sup-" + os.urandom(12).hex(),
+               NEEDLE_CONSOLE_OPERATOR_TOKEN="op-" + os.urandom(12).hex())
+    log_path = tmp_path / f"needle-console-{api_port}.log"
+    log = open(log_path, "w")
+    proc = subprocess.Popen(
+        [str(CLI), "run", "--api-port", str(api_port), "--console-port", str(console_port), *extra],
+        stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO, start_new_session=True,
+    )
+    rc = RunningConsole(proc, f"http://127.0.0.1:{api_port}", f"http://127.0.0.1:{console_port}/",
+                        env["NEEDLE_CONSOLE_OPERATOR_TOKEN"], env["NEEDLE_CONSOLE_TOKEN"], log_path)
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"needle-console exited early ({proc.returncode}):\n{rc.log()}")
+        try:
+            if httpx.get(rc.api_url + "/api/health", timeout=1.0).status_code == 200:
+                # The console prints its URL when viser is up.
+                if "console: viser on" in rc.log():
+                    return rc
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    stop_console(rc)
+    raise RuntimeError(f"needle-console did not become healthy:\n{rc.log()}")
+
+
+def stop_console(rc: RunningConsole, timeout_s: float = 5.0) -> float:
+    """SIGINT the whole process group (as Ctrl-C would); returns seconds until all exited."""
+    t0 = time.monotonic()
+    if rc.proc.poll() is None:
+        os.killpg(rc.proc.pid, signal.SIGINT)
+    try:
+        rc.proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(rc.proc.pid, signal.SIGKILL)
+        rc.proc.wait()
+    return time.monotonic() - t0
+
+
+@pytest.fixture(scope="session")
+def running(tmp_path_factory) -> RunningConsole:
+    rc = start_console(tmp_path_factory.mktemp("run"))
+    yield rc
+    stop_console(rc)

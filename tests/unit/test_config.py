@@ -1,0 +1,50 @@
+"""Configuration: one Settings object, clear errors naming the field."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from backend.config import ConfigError, ControllerConfig, MembraneConfig, Settings, TissueConfig
+
+
+def test_defaults_validate_and_generate_tokens():
+    s = Settings.build(env={})
+    assert s.api.host == "127.0.0.1"
+    assert len(s.api.operator_token) >= 16 and s.api.operator_token != s.api.supervisor_token
+
+
+def test_tokens_from_environment():
+    s = Settings.build(env={"NEEDLE_CONSOLE_TOKEN": "x" * 20, "NEEDLE_CONSOLE_OPERATOR_TOKEN": "y" * 20})
+    assert (s.api.supervisor_token, s.api.operator_token) == ("x" * 20, "y" * 20)
+
+
+def test_non_loopback_requires_explicit_token():
+    with pytest.raises(ConfigError, match="NEEDLE_CONSOLE_TOKEN"):
+        Settings.build(env={}, host="0.0.0.0")
+    assert Settings.build(env={"NEEDLE_CONSOLE_TOKEN": "z" * 20}, host="0.0.0.0").api.host == "0.0.0.0"
+
+
+@pytest.mark.parametrize("change, field", [
+    (dict(alpha=0.0), "controller.alpha"),
+    (dict(alpha=41.0), "controller.alpha"),
+    (dict(alpha=float("nan")), "controller.alpha"),
+    (dict(mode="sideways"), "controller.mode"),
+    (dict(k_a_n_per_m=-1.0), "controller.k_a_n_per_m"),
+])
+def test_bad_controller_values_name_the_field(change, field):
+    s = Settings.build(env={})
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        s.replace(controller=dataclasses.replace(ControllerConfig(), **change))
+
+
+def test_overlapping_membranes_rejected():
+    mems = (MembraneConfig(depth_m=0.02, thickness_m=0.002), MembraneConfig(depth_m=0.021))
+    with pytest.raises(ConfigError, match=r"membranes\[1\].depth_m: membranes overlap"):
+        TissueConfig(membranes=mems).validate()
+
+
+def test_negative_thickness_rejected():
+    with pytest.raises(ConfigError, match="tissue.thickness_m"):
+        TissueConfig(thickness_m=-0.01).validate()

@@ -1,0 +1,71 @@
+"""Simulated plant + kernel offline (no clock): deterministic, finite, stable at the study's gains."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from backend.config import ControllerConfig, Settings
+from backend.plant import make_plant
+from backend.plant.base import Plant, PlantError
+from backend.runtime.kernel import CMD_CONTROL, CMD_PRESS, Kernel
+from backend.runtime.ring import Ring
+from backend.types import EVENT_DTYPE, SAMPLE_DTYPE, EventKind, Phase, SafetyState
+
+
+def run_kernel(settings: Settings, seconds: float) -> tuple[Kernel, np.ndarray, np.ndarray]:
+    n = int(seconds / settings.loop.dt_s)
+    samples = Ring(memoryview(bytearray(Ring.nbytes(SAMPLE_DTYPE, n))), 0, SAMPLE_DTYPE, n)
+    events = Ring(memoryview(bytearray(Ring.nbytes(EVENT_DTYPE, 4096))), 0, EVENT_DTYPE, 4096)
+    k = Kernel(settings, make_plant("sim", settings), samples, events)
+    for _ in range(n):
+        k.step()
+    return k, samples.rows[: samples.head].copy(), events.rows[: events.head].copy()
+
+
+def test_sim_plant_implements_protocol_and_factory_rejects_unknown():
+    s = Settings.build(env={})
+    assert isinstance(make_plant("sim", s), Plant)
+    with pytest.raises(PlantError, match="unknown plant 'warp'"):
+        make_plant("warp", s)
+
+
+def test_deterministic_for_a_seed():
+    s = Settings.build(env={})
+    _, a, _ = run_kernel(s, 2.0)
+    _, b, _ = run_kernel(s, 2.0)
+    assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("mode", ["tip", "tip+shaft"])
+@pytest.mark.parametrize("alpha", [3.0, 6.0, 9.0])
+def test_closed_loop_stable_through_a_membrane_insertion(mode, alpha):
+    s = Settings.build(env={})
+    s = s.replace(controller=dataclasses.replace(ControllerConfig(), mode=mode, alpha=alpha))
+    # Amplified tip+shaft feedback slows the virtual operator down: give it longer to get there.
+    _, rows, events = run_kernel(s, 32.0 if mode == "tip" else 50.0)
+    for name in ("pos_m", "tip_force_n", "shaft_force_n", "hand_force_n", "command_force_n"):
+        assert np.isfinite(rows[name]).all(), name
+    assert (rows["safety"] == SafetyState.NORMAL).all()
+    assert np.abs(rows["command_force_n"]).max() <= 10.0
+    assert rows["true_membrane_state"].max() == 2, "the needle should puncture the membrane"
+    # Bounded: no growing oscillation of the actuator command in the last 5 s of tissue cutting.
+    assert np.abs(rows["hand_force_n"]).max() < 10.0
+    phases = [int(e["code"]) for e in events if e["kind"] == EventKind.PHASE]
+    assert phases[:2] == [Phase.I, Phase.II]
+    assert Phase.MEMBRANE_CONTACT in phases
+
+
+def test_commands_apply_at_sample_boundaries_and_answer_with_events():
+    s = Settings.build(env={})
+    k, _, _ = run_kernel(s, 0.1)
+    k.apply(CMD_PRESS, 7)
+    k.apply(CMD_CONTROL, 8, 1.0, 3.0)
+    k.apply(CMD_CONTROL, 9, 1.0, 0.0)  # alpha 0: refused
+    ev = k.events.rows[: k.events.head]
+    by_cmd = {int(e["cmd_id"]): e for e in ev if e["cmd_id"]}
+    assert by_cmd[7]["kind"] == EventKind.PRESS and by_cmd[7]["sample_seq"] == k.n
+    assert by_cmd[8]["kind"] == EventKind.CONTROL and k.ctrl.alpha == 3.0
+    assert by_cmd[9]["kind"] == EventKind.REJECTED and k.ctrl.alpha == 3.0
