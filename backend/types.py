@@ -7,6 +7,7 @@ rows of `SAMPLE_DTYPE` in the shared-memory ring. SI units everywhere; names car
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
@@ -217,3 +218,21 @@ REJECT_MESSAGES = {
     RejectReason.UNKNOWN_COMMAND: "unknown command",
     RejectReason.INVALID_VALUE: "invalid value",
 }
+
+
+@dataclass(frozen=True, slots=True)
+class LoopStats:
+    """Snapshot of the loop statistics (API edge); also the wire shape of `State.loop`."""
+
+    running: bool
+    loop_time_s: float
+    steps_run: int
+    steps_due: int
+    lag_ms_p50: float
+    lag_ms_p99: float
+    lag_ms_max: float
+    overruns: int
+    longest_overrun_streak: int
+    step_us_median: float
+    step_us_p99: float
+    heartbeat_age_s: float

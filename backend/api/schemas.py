@@ -12,26 +12,13 @@ from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from backend.types import LoopStats
+
 PROTOCOL_VERSION = 1
 
 
 class _Model(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
-
-
-class LoopStatsModel(_Model):
-    running: bool
-    loop_time_s: float
-    steps_run: int
-    steps_due: int
-    lag_ms_p50: float
-    lag_ms_p99: float
-    lag_ms_max: float
-    overruns: int
-    longest_overrun_streak: int
-    step_us_median: float
-    step_us_p99: float
-    heartbeat_age_s: float
 
 
 class Health(_Model):
@@ -81,7 +68,7 @@ class State(_Model):
     mode: Literal["tip", "tip+shaft"]
     alpha: float
     safety: SafetyModel
-    loop: LoopStatsModel
+    loop: LoopStats
     presses: int
 
 

@@ -14,7 +14,6 @@ import os
 import queue
 import signal
 import sys
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -23,7 +22,7 @@ from backend.config import Settings
 from backend.plant import make_plant
 from backend.runtime.kernel import Kernel
 from backend.runtime.ring import Stat, Telemetry
-from backend.types import EventKind
+from backend.types import EventKind, LoopStats
 
 CMD_STOP = "stop"
 
@@ -161,24 +160,6 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
         stats[Stat.RUNNING] = 0.0
         plant.close()
         tele.close()
-
-
-@dataclass(frozen=True, slots=True)
-class LoopStats:
-    """Snapshot of the loop statistics (API edge)."""
-
-    running: bool
-    loop_time_s: float
-    steps_run: int
-    steps_due: int
-    lag_ms_p50: float
-    lag_ms_p99: float
-    lag_ms_max: float
-    overruns: int
-    longest_overrun_streak: int
-    step_us_median: float
-    step_us_p99: float
-    heartbeat_age_s: float
 
 
 class LoopProcess:

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 from fastapi import APIRouter, Depends
 from fastapi.responses import JSONResponse
 
 from backend import __version__
 from backend.api.auth import Role
 from backend.api.deps import Runtime, get_runtime, require
-from backend.api.schemas import Health, LoopStatsModel, SafetyModel, State, StreamEnvelope
+from backend.api.schemas import Health, SafetyModel, State, StreamEnvelope
 from backend.api.stream import SAFETY_LABELS
 from backend.types import ALARM_MESSAGES, PHASE_LABELS, AlarmCode, FeedbackMode, Phase, SafetyState
 
@@ -19,8 +17,6 @@ router = APIRouter(prefix="/api", tags=["system"])
 HEARTBEAT_MAX_AGE_S = 1.0
 
 
-def loop_stats(rt: Runtime) -> LoopStatsModel:
-    return LoopStatsModel(**dataclasses.asdict(rt.loop.stats()))
 
 
 @router.get("/health", response_model=Health, responses={503: {"model": Health}})
@@ -39,7 +35,7 @@ def health(rt: Runtime = Depends(get_runtime)) -> JSONResponse:
 @router.get("/state", response_model=State)
 def state(rt: Runtime = Depends(get_runtime), _: Role = Depends(require(Role.OPERATOR))) -> State:
     row = rt.hub.latest_row()
-    stats = loop_stats(rt)
+    stats = rt.loop.stats()
     if row is None:
         return State(loop_time_s=0.0, seq=0, pos_m=0.0, tip_depth_m=0.0, tip_force_n=0.0, shaft_force_n=0.0,
                      hand_force_n=0.0, actuator_force_n=0.0, phase="air", mode=rt.settings.controller.mode,
