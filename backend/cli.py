@@ -103,9 +103,27 @@ def cmd_console(args: argparse.Namespace) -> int:
     return 0  # pragma: no cover
 
 
+# Subcommands owned by other packages: each module exposes `register(subparsers)` and adds
+# its own parser(s) with `set_defaults(func=...)`. `evaluate` is a group: modules in
+# EVALUATE_MODULES add sub-subcommands to it (evaluate alpha / estimator / detector ...).
+COMMAND_MODULES: tuple[str, ...] = ()
+EVALUATE_MODULES: tuple[str, ...] = ()
+
+
+def _register_modules(sub, modules: tuple[str, ...]) -> None:
+    import importlib
+
+    for name in modules:
+        importlib.import_module(name).register(sub)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="needle-console", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
+    _register_modules(sub, COMMAND_MODULES)
+    if EVALUATE_MODULES:
+        ev = sub.add_parser("evaluate", help="offline evaluations that reproduce the papers' figures and tables")
+        _register_modules(ev.add_subparsers(dest="evaluation", required=True), EVALUATE_MODULES)
     p = sub.add_parser("run", help="backend (loop + API) and the viser console, on the simulated plant")
     _add_net_args(p)
     p.set_defaults(func=cmd_run)

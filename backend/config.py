@@ -152,6 +152,7 @@ class SafetyConfig:
     soft_margin_m: float = 0.003  # soft limits sit this far inside the stroke
     brake_damping_n_s_per_m: float = 400.0  # category-1 controlled stop
     stop_vel_mps: float = 0.0002  # below this a controlled stop is complete
+    stop_timeout_s: float = 0.5  # ... or after this long braking (the hand may keep pushing)
     overrun_lag_s: float = 0.002
     overrun_streak_limit: int = 100  # consecutive late steps (20 ms at 5 kHz) -> fault
 

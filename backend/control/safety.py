@@ -9,6 +9,8 @@ Stop categories (IEC 60204-1):
   longer believe, so the actuator lets go and the needle stays in the operator's hand.
 - cat 1 (brake to standstill, then force off) for faults where the encoder is still
   trustworthy: e-stop, a saturated force sensor, a loop overrun streak, a lost link.
+  Braking ends at standstill or after `stop_timeout_s` (the operator's hand may keep
+  pushing the needle, so standstill is not guaranteed); the force is then off.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ class SafetySupervisor:
     __slots__ = (
         "cfg", "state", "alarm", "max_force_n", "max_vel_mps", "soft_min_m", "soft_max_m",
         "jump_limit_m", "tip_fs_n", "other_fs_n", "_last_seq", "_last_pos_m", "_late_streak",
-        "longest_streak", "_fault_now",
+        "longest_streak", "_fault_now", "_stop_steps", "_stop_limit_steps",
     )
 
     def __init__(self, cfg: SafetyConfig, device: DeviceConfig, dt_s: float) -> None:
@@ -40,6 +42,7 @@ class SafetySupervisor:
         self.soft_max_m = cfg.stroke_max_m - cfg.soft_margin_m
         # An encoder may move at most v_max*dt plus one quantum between samples.
         self.jump_limit_m = self.max_vel_mps * dt_s + device.encoder_resolution_m * 1.0001
+        self._stop_limit_steps = max(1, int(round(cfg.stop_timeout_s / dt_s)))
         self.tip_fs_n = device.tip_full_scale_n
         self.other_fs_n = device.other_full_scale_n
         self.reset()
@@ -52,6 +55,7 @@ class SafetySupervisor:
         self._late_streak = 0
         self.longest_streak = 0
         self._fault_now = AlarmCode.NONE
+        self._stop_steps = 0
 
     # -- checks -------------------------------------------------------------------------
     def _classify(self, r: Reading) -> AlarmCode:
@@ -95,6 +99,7 @@ class SafetySupervisor:
             self.state = SafetyState.SAFE
         elif self.state == SafetyState.NORMAL:
             self.state = SafetyState.STOPPING
+            self._stop_steps = 0
         else:
             return AlarmCode.NONE  # already stopping for an earlier alarm
         self.alarm = code
@@ -123,8 +128,9 @@ class SafetySupervisor:
         if self.state == SafetyState.SAFE:
             return 0.0
         if self.state == SafetyState.STOPPING:
-            if abs(v) < cfg.stop_vel_mps:
-                self.state = SafetyState.SAFE
+            self._stop_steps += 1
+            if abs(v) < cfg.stop_vel_mps or self._stop_steps >= self._stop_limit_steps:
+                self.state = SafetyState.SAFE  # stopped, or braking timed out: force off
                 return 0.0
             force_n = -cfg.brake_damping_n_s_per_m * v
         elif not math.isfinite(force_n):

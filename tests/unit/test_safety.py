@@ -114,3 +114,17 @@ def test_any_reading_stream_gives_bounded_finite_commands(stream):
         assert math.isfinite(out) and abs(out) <= 10.0
         if code != AlarmCode.NONE:
             assert s.state in (SafetyState.STOPPING, SafetyState.SAFE)
+
+
+def test_controlled_stop_times_out_to_force_off_while_the_hand_keeps_pushing():
+    s = _sup()
+    steps = int(SafetyConfig().stop_timeout_s / DT)
+    s.check(_reading(1, vel=0.003), 0.0)
+    s.estop()
+    for i in range(steps - 1):
+        r = _reading(2 + i, vel=0.003)
+        s.check(r, 0.0)
+        assert s.limit(0.0, r) < 0.0
+    r = _reading(1 + steps, vel=0.003)
+    s.check(r, 0.0)
+    assert s.limit(0.0, r) == 0.0 and s.state == SafetyState.SAFE

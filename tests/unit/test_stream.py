@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 
 import numpy as np
 from hypothesis import given, settings
@@ -44,7 +45,9 @@ def test_slow_client_drops_frames_but_never_events():
         c.put_frame(build_frame(rows, 5, 0))
         c.put_event(EventMsg(seq=i + 1, kind="phase", label="I", t_s=0.0, sample_seq=1, pos_m=0.0,
                              tip_depth_m=0.0, value=0.0))
-    out = asyncio.run(c.next_messages())
+    # Own thread, own event loop: a session-scoped Playwright may own this thread's loop.
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        out = pool.submit(asyncio.run, c.next_messages()).result()
     events = [m for m in out if m.type == "event"]
     frames = [m for m in out if m.type == "frame"]
     assert [e.seq for e in events] == list(range(1, 11))
