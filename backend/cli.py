@@ -10,13 +10,37 @@ import sys
 import threading
 import time
 
-from backend.config import ConfigError, Settings, is_loopback
+from backend.config import ConfigError, Settings
 
 
 def _add_net_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", default=None, help="bind address (default 127.0.0.1; anything else needs NEEDLE_CONSOLE_TOKEN)")
     p.add_argument("--api-port", type=int, default=None, help="API port (default 8000)")
     p.add_argument("--console-port", type=int, default=None, help="viser console port (default 8080)")
+
+
+def _add_plant_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default=None,
+                   help="simulated plant preset: brain-phantom, pork-ribs, homogeneous (or NEEDLE_CONSOLE_PRESET)")
+    p.add_argument("--tissue", default=None, metavar="FILE", help="tissue TOML/JSON file (replaces the preset's tissue)")
+    p.add_argument("--replay", default=None, metavar="FILE",
+                   help="show a recording (MCAP) like a live run: no actuator, speed x0.25-x8 and pause from the console")
+
+
+def _settings(args: argparse.Namespace) -> Settings:
+    """Settings from the environment and the CLI; with --replay, the recording's configuration."""
+    settings = Settings.build(host=args.host, api_port=args.api_port, console_port=args.console_port,
+                              preset=None if args.replay else args.preset, tissue_file=None if args.replay else args.tissue)
+    if not args.replay:
+        return settings
+    if args.preset or args.tissue:
+        raise ConfigError("--replay uses the recorded configuration; drop --preset/--tissue")
+    from backend.recording.replay import live_settings
+
+    try:
+        return live_settings(args.replay, settings)
+    except (ValueError, KeyError, TypeError) as exc:  # RecordingFormatError, ConfigError, a foreign configuration
+        raise ConfigError(f"--replay: {exc}") from None
 
 
 def _client_host(host: str) -> str:
@@ -55,12 +79,15 @@ def _console_cmd(settings: Settings) -> tuple[list[str], dict[str, str]]:
 def _print_urls(settings: Settings, with_console: bool) -> None:
     h = _client_host(settings.api.host)
     a = settings.api
-    lines = ["", "needle-console is running (simulated plant)" if settings.plant == "sim" else "needle-console is running"]
+    lines = ["", "needle-console is running (simulated plant)" if settings.plant == "sim" else
+             f"needle-console is replaying {settings.plant.partition(':')[2]} (no actuator)"
+             if settings.plant.startswith("replay:") else "needle-console is running"]
     if with_console:
         lines.append(f"  console     http://{h}:{a.console_port}/")
     lines += [
         f"  API docs    http://{h}:{a.api_port}/docs",
         f"  status page http://{h}:{a.api_port}/?token={a.operator_token}",
+        f"  supervisor  http://{h}:{a.api_port}/supervisor.html?token={a.supervisor_token}",
         f"  operator token    {a.operator_token}",
         f"  supervisor token  {a.supervisor_token}",
         "  Ctrl-C stops everything.",
@@ -70,13 +97,13 @@ def _print_urls(settings: Settings, with_console: bool) -> None:
 
 
 def cmd_backend(args: argparse.Namespace) -> int:
-    settings = Settings.build(host=args.host, api_port=args.api_port, console_port=args.console_port)
+    settings = _settings(args)
     _serve(settings, on_started=lambda: _print_urls(settings, with_console=False))
     return 0
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    settings = Settings.build(host=args.host, api_port=args.api_port, console_port=args.console_port)
+    settings = _settings(args)
     cmd, env = _console_cmd(settings)
     # The console retries until the API answers, so it may start first.
     console = subprocess.Popen(cmd, env=env)
@@ -106,8 +133,8 @@ def cmd_console(args: argparse.Namespace) -> int:
 # Subcommands owned by other packages: each module exposes `register(subparsers)` and adds
 # its own parser(s) with `set_defaults(func=...)`. `evaluate` is a group: modules in
 # EVALUATE_MODULES add sub-subcommands to it (evaluate alpha / estimator / detector ...).
-COMMAND_MODULES: tuple[str, ...] = ()
-EVALUATE_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("backend.trials.cli", "backend.recording.cli", "backend.plant.simulate")
+EVALUATE_MODULES: tuple[str, ...] = ("backend.estimation.cli_evaluate", "backend.control.cli_evaluate")
 
 
 def _register_modules(sub, modules: tuple[str, ...]) -> None:
@@ -126,9 +153,11 @@ def build_parser() -> argparse.ArgumentParser:
         _register_modules(ev.add_subparsers(dest="evaluation", required=True), EVALUATE_MODULES)
     p = sub.add_parser("run", help="backend (loop + API) and the viser console, on the simulated plant")
     _add_net_args(p)
+    _add_plant_args(p)
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("backend", help="loop process + API only")
     _add_net_args(p)
+    _add_plant_args(p)
     p.set_defaults(func=cmd_backend)
     p = sub.add_parser("console", help="the viser console, a client of a running backend")
     _add_net_args(p)
@@ -152,5 +181,3 @@ def main(argv: list[str] | None = None) -> int:
 if __name__ == "__main__":
     sys.exit(main())
 
-
-__all__ = ["main", "is_loopback"]

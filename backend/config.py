@@ -11,6 +11,7 @@ import math
 import os
 import secrets
 from dataclasses import dataclass, field
+from pathlib import Path
 
 
 class ConfigError(ValueError):
@@ -23,61 +24,196 @@ def _require(cond: bool, name: str, why: str) -> None:
 
 
 @dataclass(frozen=True, slots=True)
+class LayerConfig:
+    """One layer of the tissue stack along the insertion axis (see backend/plant/tissue.py).
+
+    Front (the layer's near face, met by the tip): indentation force
+    `k1*u + k2*u**2` for indentation u (grows faster than linearly while the surface
+    deforms) until `rupture_force_n`; 0 means no distinct front (contiguous tissue). After
+    rupture the tip travels `rupture_gap_m` through the tear before cutting resumes.
+    Cutting while advancing (seed 000 eq. 2 plus a constant): `cutting_force_n + s*v`.
+    Shaft friction per metre of outer shaft in contact (seed 000 eq. 2, mu*P*d*pi):
+    `friction_n_per_m`, held elastically when stopped and relaxing with `friction_relax_s`.
+    A torn layer with `shaft_grip_n > 0` grips the outer needle (seed 001 Fig. 7b). Muscle
+    fibre bundles every `fibre_spacing_m` stretch with the needle and rupture (seed 000 Fig. 5).
+    """
+
+    name: str = "tissue"
+    thickness_m: float = 0.080
+    front_stiffness_n_per_m: float = 20.0
+    front_stiffening_n_per_m2: float = 2.0e4
+    rupture_force_n: float = 0.15
+    rupture_gap_m: float = 0.0
+    cutting_force_n: float = 0.12
+    cutting_damping_n_s_per_m: float = 20.0  # seed 000 eq. 2: f_tip = s * xdot
+    friction_n_per_m: float = 18.0
+    friction_relax_s: float = 30.0
+    shaft_grip_n: float = 0.0
+    grip_relax_s: float = 0.4
+    fibre_spacing_m: float = 0.0  # 0 = no fibre bundles
+    fibre_stiffness_n_per_m: float = 0.0
+    fibre_rupture_force_n: float = 0.0
+    membrane: bool = False
+
+    def validate(self, name: str = "layer") -> None:
+        _require(self.thickness_m > 0.0, f"{name}.thickness_m", "must be > 0")
+        for f in ("front_stiffness_n_per_m", "front_stiffening_n_per_m2", "rupture_force_n", "rupture_gap_m",
+                  "cutting_force_n", "cutting_damping_n_s_per_m", "friction_n_per_m", "shaft_grip_n",
+                  "fibre_spacing_m", "fibre_stiffness_n_per_m", "fibre_rupture_force_n"):
+            v = getattr(self, f)
+            _require(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0, f"{name}.{f}", "must be a finite number >= 0")
+        _require(self.friction_relax_s > 0.0, f"{name}.friction_relax_s", "must be > 0")
+        _require(self.grip_relax_s > 0.0, f"{name}.grip_relax_s", "must be > 0")
+        if self.rupture_force_n > 0.0:
+            _require(self.front_stiffness_n_per_m + self.front_stiffening_n_per_m2 > 0.0,
+                     f"{name}.front_stiffness_n_per_m", "a front with a rupture force needs stiffness")
+        if self.fibre_spacing_m > 0.0:
+            _require(self.fibre_stiffness_n_per_m > 0.0 and self.fibre_rupture_force_n > 0.0,
+                     f"{name}.fibre_stiffness_n_per_m", "fibre bundles need stiffness and rupture force > 0")
+
+
+@dataclass(frozen=True, slots=True)
 class MembraneConfig:
-    """A thin stiff layer inside the tissue (seed 001: silicone vessel-wall mimic)."""
+    """A thin stiff layer embedded in the host stack at `depth_m` (seed 001: silicone vessel-wall mimic).
+
+    Becomes a `LayerConfig(membrane=True)` inside the host layer it lies in (which is split),
+    keeping the host's cutting and friction; its own front, gap and shaft grip.
+    """
 
     depth_m: float = 0.035  # from the tissue surface to the membrane's near face
     thickness_m: float = 0.0008
-    stiffness_n_per_m: float = 250.0  # tenting stiffness felt at the tip before rupture
-    rupture_force_n: float = 0.35  # tip force at which the membrane tears
+    front_stiffness_n_per_m: float = 150.0
+    front_stiffening_n_per_m2: float = 4.0e4
+    rupture_force_n: float = 0.35
+    rupture_gap_m: float = 0.0005
     shaft_grip_n: float = 0.25  # extra shaft force once the torn membrane meets the outer needle
+    grip_relax_s: float = 0.4
 
     def validate(self, name: str = "membrane") -> None:
         _require(self.depth_m > 0.0, f"{name}.depth_m", "must be > 0")
         _require(self.thickness_m > 0.0, f"{name}.thickness_m", "must be > 0")
-        _require(self.stiffness_n_per_m > 0.0, f"{name}.stiffness_n_per_m", "must be > 0")
+        _require(self.front_stiffness_n_per_m > 0.0, f"{name}.front_stiffness_n_per_m", "must be > 0")
+        _require(self.front_stiffening_n_per_m2 >= 0.0, f"{name}.front_stiffening_n_per_m2", "must be >= 0")
         _require(self.rupture_force_n > 0.0, f"{name}.rupture_force_n", "must be > 0")
+        _require(self.rupture_gap_m >= 0.0, f"{name}.rupture_gap_m", "must be >= 0")
         _require(self.shaft_grip_n >= 0.0, f"{name}.shaft_grip_n", "must be >= 0")
+        _require(self.grip_relax_s > 0.0, f"{name}.grip_relax_s", "must be > 0")
 
 
 @dataclass(frozen=True, slots=True)
 class TissueConfig:
-    """Layered tissue block along the insertion axis (simple spine model; deepened in plant/)."""
+    """Tissue block: a stack of layers from the surface inwards, plus embedded membranes.
+
+    Defaults are the `brain-phantom` preset (seed 001): PVC parenchyma with one 0.8 mm
+    silicone membrane 35 mm deep. Presets and files: backend/plant/presets.py.
+    """
 
     surface_pos_m: float = 0.020  # carriage position at which the tip touches the surface
-    thickness_m: float = 0.080
-    cutting_force_n: float = 0.12  # constant part of the tip force while cutting
-    cutting_damping_n_s_per_m: float = 20.0  # seed 000 eq. 2: f_tip = s * xdot (+ constant)
-    friction_n_per_m: float = 18.0  # shaft friction per metre of shaft in contact
-    friction_slip_vel_mps: float = 0.0003  # velocity scale of the smooth stick/slip
-    tip_to_shaft_m: float = 0.005  # inner tip sticks out 5 mm beyond the outer shaft
+    layers: tuple[LayerConfig, ...] = (LayerConfig(name="parenchyma"),)
     membranes: tuple[MembraneConfig, ...] = (MembraneConfig(),)
+    cutting_slip_vel_mps: float = 0.0003  # velocity scale of the tanh that switches cutting on
+    static_friction_ratio: float = 1.15  # Karnopp/Stribeck: breakaway / sliding friction
+    stribeck_vel_mps: float = 0.0005
+    presliding_m: float = 2.0e-4  # elastic tissue displacement before the shaft slips
+    grip_presliding_m: float = 2.0e-5
+    exit_fall_fraction: float = 0.0  # phase III (seed 000 Fig. 6): friction falls after the tip exits ...
+    exit_fall_s: float = 0.15
+    exit_rise_fraction: float = 0.0  # ... then rises slightly (tissue relaxation)
+    exit_rise_s: float = 0.8
+
+    @property
+    def thickness_m(self) -> float:
+        return sum(layer.thickness_m for layer in self.layers)
+
+    def stack(self) -> tuple[LayerConfig, ...]:
+        """The effective layer stack: host layers split around the membranes (validated input)."""
+        out: list[LayerConfig] = []
+        mems = sorted(self.membranes, key=lambda m: m.depth_m)
+        top = 0.0
+        for host in self.layers:
+            start, end = top, top + host.thickness_m
+            cur, first = start, True
+            for m in mems:
+                if not (start <= m.depth_m < end):
+                    continue
+                if m.depth_m > cur:
+                    out.append(dataclasses.replace(host, thickness_m=m.depth_m - cur,
+                                                   rupture_force_n=host.rupture_force_n if first else 0.0))
+                    first = False
+                out.append(dataclasses.replace(
+                    host, name=f"{host.name}-membrane", thickness_m=m.thickness_m,
+                    front_stiffness_n_per_m=m.front_stiffness_n_per_m,
+                    front_stiffening_n_per_m2=m.front_stiffening_n_per_m2, rupture_force_n=m.rupture_force_n,
+                    rupture_gap_m=m.rupture_gap_m, shaft_grip_n=m.shaft_grip_n, grip_relax_s=m.grip_relax_s,
+                    fibre_spacing_m=0.0, membrane=True))
+                first = False
+                cur = m.depth_m + m.thickness_m
+            if end - cur > 1e-12:
+                out.append(host if first else dataclasses.replace(host, thickness_m=end - cur, rupture_force_n=0.0))
+            top = end
+        return tuple(out)
 
     def validate(self) -> None:
-        _require(self.thickness_m > 0.0, "tissue.thickness_m", "must be > 0")
+        _require(len(self.layers) >= 1, "tissue.layers", "need at least one layer")
         _require(self.surface_pos_m >= 0.0, "tissue.surface_pos_m", "must be >= 0")
-        _require(self.cutting_force_n >= 0.0, "tissue.cutting_force_n", "must be >= 0")
-        _require(self.friction_n_per_m >= 0.0, "tissue.friction_n_per_m", "must be >= 0")
-        _require(self.friction_slip_vel_mps > 0.0, "tissue.friction_slip_vel_mps", "must be > 0")
+        for i, layer in enumerate(self.layers):
+            _require(isinstance(layer, LayerConfig), f"tissue.layers[{i}]", "must be a layer table")
+            layer.validate(f"tissue.layers[{i}]")
+        _require(self.cutting_slip_vel_mps > 0.0, "tissue.cutting_slip_vel_mps", "must be > 0")
+        _require(self.static_friction_ratio >= 1.0, "tissue.static_friction_ratio", "must be >= 1")
+        _require(self.stribeck_vel_mps > 0.0, "tissue.stribeck_vel_mps", "must be > 0")
+        _require(self.presliding_m > 0.0, "tissue.presliding_m", "must be > 0")
+        _require(self.grip_presliding_m > 0.0, "tissue.grip_presliding_m", "must be > 0")
+        _require(0.0 <= self.exit_fall_fraction < 1.0, "tissue.exit_fall_fraction", "must be in [0, 1)")
+        _require(0.0 <= self.exit_rise_fraction < 1.0, "tissue.exit_rise_fraction", "must be in [0, 1)")
+        _require(self.exit_fall_s > 0.0, "tissue.exit_fall_s", "must be > 0")
+        _require(self.exit_rise_s > 0.0, "tissue.exit_rise_s", "must be > 0")
+        total = self.thickness_m
         last_end = 0.0
-        for i, m in enumerate(sorted(self.membranes, key=lambda m: m.depth_m)):
-            m.validate(f"tissue.membranes[{i}]")
-            _require(m.depth_m >= last_end, f"tissue.membranes[{i}].depth_m", "membranes overlap")
-            _require(m.depth_m + m.thickness_m <= self.thickness_m, f"tissue.membranes[{i}].depth_m",
-                     "membrane lies outside the tissue block")
+        order = sorted(range(len(self.membranes)), key=lambda j: self.membranes[j].depth_m)
+        for rank, j in enumerate(order):
+            m = self.membranes[j]
+            name = f"tissue.membranes[{rank}]"
+            m.validate(name)
+            _require(m.depth_m >= last_end, f"{name}.depth_m", "membranes overlap")
+            _require(m.depth_m + m.thickness_m <= total, f"{name}.depth_m", "membrane lies outside the tissue block")
             last_end = m.depth_m + m.thickness_m
 
 
 @dataclass(frozen=True, slots=True)
 class DeviceConfig:
-    """1-DOF cable-driven carriage of seed 001 (limits are the device's, never exceeded)."""
+    """1-DOF cable-driven carriage of seed 001 with its needle and four compliant force sensors.
 
+    Limits are the device's, never exceeded. Each force sensor is a flexure beam: a spring
+    (stiffness, light damping ratio) carrying a small moving mass (seed 001 Fig. 4, "k_s").
+    The sensor stiffnesses set the loop's resonances and so the alpha at which the closed
+    loop loses stability: they are tuning values, documented in docs/architecture.md.
+    """
+
+    needle: str = "coaxial"  # or "conventional": one needle, one base sensor (total force only)
     carriage_mass_kg: float = 0.25
-    carriage_damping_n_s_per_m: float = 15.0  # geared DC motor back-EMF + guide friction
+    carriage_damping_n_s_per_m: float = 2.0  # linear guide
+    motor_damping_n_s_per_m: float = 13.0  # geared DC motor back-EMF through the cable
+    motor_no_load_vel_mps: float = 0.012  # torque-speed line: no drive force at this speed
     max_force_n: float = 10.0
     max_vel_mps: float = 0.010
     stroke_m: float = 0.130
+    tip_to_shaft_m: float = 0.005  # inner tip sticks out 5 mm beyond the outer shaft (seed 001)
+    outer_diameter_m: float = 0.002
     encoder_resolution_m: float = 1e-5  # 0.01 mm optical encoder
+    # Sensor beams: stiffness (N/m), moving mass (kg), damping ratio.
+    # Tip and shaft beam stiffness tuned (issue 4) so the alpha sweep of seed 001 Fig. 10 loses
+    # stability near the seed's alpha: ~30 in tip mode, ~13 in tip+shaft (seed: 29, > 12);
+    # `needle-console evaluate alpha`, docs/architecture.md "Stability guard".
+    tip_sensor_stiffness_n_per_m: float = 1.0e4
+    tip_sensor_mass_kg: float = 0.005  # inner needle + its slider share
+    shaft_sensor_stiffness_n_per_m: float = 2.2e4
+    shaft_sensor_mass_kg: float = 0.010  # outer needle + its slider share
+    hand_sensor_stiffness_n_per_m: float = 5.0e4
+    handle_mass_kg: float = 0.020
+    actuator_sensor_stiffness_n_per_m: float = 5.0e4
+    actuator_mass_kg: float = 0.050  # motor rotor inertia reflected through the cable
+    sensor_damping_ratio: float = 0.05
     # Calibration noise RMSE of the four force sensors (seed 001 §II-A).
     tip_noise_n: float = 0.0042
     shaft_noise_n: float = 0.030
@@ -87,10 +223,18 @@ class DeviceConfig:
     other_full_scale_n: float = 40.0
 
     def validate(self) -> None:
+        _require(self.needle in ("coaxial", "conventional"), "device.needle", "must be 'coaxial' or 'conventional'")
         _require(self.carriage_mass_kg > 0.0, "device.carriage_mass_kg", "must be > 0")
         _require(0.0 < self.max_force_n <= 10.0, "device.max_force_n", "must be in (0, 10] N")
         _require(0.0 < self.max_vel_mps <= 0.010, "device.max_vel_mps", "must be in (0, 0.010] m/s")
         _require(0.0 < self.stroke_m <= 0.130, "device.stroke_m", "must be in (0, 0.130] m")
+        _require(self.motor_no_load_vel_mps >= self.max_vel_mps, "device.motor_no_load_vel_mps", "must be >= max_vel_mps")
+        _require(self.tip_to_shaft_m >= 0.0, "device.tip_to_shaft_m", "must be >= 0")
+        for f in ("tip_sensor_stiffness_n_per_m", "tip_sensor_mass_kg", "shaft_sensor_stiffness_n_per_m",
+                  "shaft_sensor_mass_kg", "hand_sensor_stiffness_n_per_m", "handle_mass_kg",
+                  "actuator_sensor_stiffness_n_per_m", "actuator_mass_kg", "encoder_resolution_m"):
+            _require(getattr(self, f) > 0.0, f"device.{f}", "must be > 0")
+        _require(0.0 <= self.sensor_damping_ratio < 1.0, "device.sensor_damping_ratio", "must be in [0, 1)")
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,39 +250,88 @@ class HandConfig:
     stiffness_n_per_m: float = 300.0
     damping_n_s_per_m: float = 6.0
 
+    def validate(self) -> None:
+        _require(self.mass_kg > 0.0, "hand.mass_kg", "must be > 0")
+        _require(self.stiffness_n_per_m >= 0.0, "hand.stiffness_n_per_m", "must be >= 0")
+        _require(self.damping_n_s_per_m >= 0.0, "hand.damping_n_s_per_m", "must be >= 0")
+
+
+OPERATOR_POLICIES = ("cycle", "constant", "move-pause-move", "stop-after-puncture", "manual", "stage")
+
 
 @dataclass(frozen=True, slots=True)
 class OperatorConfig:
-    """Virtual operator for the live demo: advance, pause, retract, repeat."""
+    """Who moves the needle (backend/plant/operator.py).
 
+    Hand policies give the intended hand trajectory the hand model tracks: `cycle` (live
+    demo: advance, pause, retract, repeat), `constant`, `move-pause-move` (seed 001:
+    "repeated nearly constant velocity movements"), `stop-after-puncture` (stops and holds
+    `reaction_s` after feeling the hand jump forward at a puncture), `manual` (velocity set live).
+    `stage`: seed 000's motorised stage moves the carriage at `speed_mps` for `travel_m`;
+    no hand, the actuator command is not applied.
+    """
+
+    policy: str = "cycle"
     speed_mps: float = 0.002
     retract_speed_mps: float = 0.005
     target_pos_m: float = 0.090  # carriage position to advance to (70 mm deep)
     pause_s: float = 1.5
     start_pos_m: float = 0.005
+    move_s: float = 2.0  # move-pause-move: length of each movement
+    reaction_s: float = 0.15  # stop-after-puncture: human reaction time
+    puncture_surge_mps: float = 0.005  # felt puncture: hand carried this much faster than intended ...
+    puncture_surge_s: float = 0.010  # ... over this low-pass time
+    stop_after_punctures: int = 1  # stop at the first felt one (a brain phantom's surface gives no jump)
+    travel_m: float = 0.040  # stage: seed 000 drives 40 mm, then stops
 
     def validate(self) -> None:
+        _require(self.policy in OPERATOR_POLICIES, "operator.policy", f"must be one of {', '.join(OPERATOR_POLICIES)}")
         _require(0.0 < self.speed_mps <= 0.010, "operator.speed_mps", "must be in (0, 0.010] m/s")
         _require(0.0 < self.retract_speed_mps <= 0.010, "operator.retract_speed_mps", "must be in (0, 0.010] m/s")
         _require(self.start_pos_m < self.target_pos_m, "operator.target_pos_m", "must exceed start_pos_m")
+        _require(self.pause_s >= 0.0, "operator.pause_s", "must be >= 0")
+        _require(self.move_s > 0.0, "operator.move_s", "must be > 0")
+        _require(self.reaction_s >= 0.0, "operator.reaction_s", "must be >= 0")
+        _require(self.puncture_surge_mps > 0.0, "operator.puncture_surge_mps", "must be > 0")
+        _require(self.puncture_surge_s > 0.0, "operator.puncture_surge_s", "must be > 0")
+        _require(self.travel_m > 0.0, "operator.travel_m", "must be > 0")
+        _require(isinstance(self.stop_after_punctures, int) and self.stop_after_punctures >= 1,
+                 "operator.stop_after_punctures", "must be an integer >= 1")
+
+
+CONTROL_MODES = ("tip", "tip+shaft", "transparent", "stage")
 
 
 @dataclass(frozen=True, slots=True)
 class ControllerConfig:
-    """Admittance controller of seed 001 eq. (1)-(2). Units: k_if m/(N s), k_pf m/N, k_a N/m."""
+    """Admittance controller of seed 001 eq. (1)-(2) (backend/control/admittance.py).
+
+    Units: k_if m/(N s) (x_d moves k_if metres per second per newton of force error),
+    k_pf m/N (x_d offset per newton of error), k_a N/m (actuator force per metre of position
+    error). Modes: tip, tip+shaft, transparent (alpha = 1, tip+shaft), stage (x_d ramps at
+    `stage_speed_mps` for `stage_travel_m`, seed 000's motorised stage at 3 mm/s over 40 mm).
+    The live stability guard (backend/control/stability.py) refuses unstable alpha/gains.
+    """
 
     mode: str = "tip"
     alpha: float = 6.0
     k_if_m_per_n_s: float = 0.02
     k_pf_m_per_n: float = 1.0e-4
     k_a_n_per_m: float = 2000.0
+    stage_speed_mps: float = 0.003
+    stage_travel_m: float = 0.040
 
     def validate(self) -> None:
-        _require(self.mode in ("tip", "tip+shaft"), "controller.mode", "must be 'tip' or 'tip+shaft'")
-        _require(math.isfinite(self.alpha) and 1.0 <= self.alpha <= 40.0, "controller.alpha", "must be in [1, 40]")
-        _require(self.k_if_m_per_n_s > 0.0, "controller.k_if_m_per_n_s", "must be > 0")
-        _require(self.k_pf_m_per_n >= 0.0, "controller.k_pf_m_per_n", "must be >= 0")
-        _require(self.k_a_n_per_m > 0.0, "controller.k_a_n_per_m", "must be > 0")
+        _require(self.mode in CONTROL_MODES, "controller.mode", f"must be one of {', '.join(CONTROL_MODES)}")
+        _require(isinstance(self.alpha, (int, float)) and math.isfinite(self.alpha) and 1.0 <= self.alpha <= 40.0,
+                 "controller.alpha", "must be in [1, 40]")
+        for f in ("k_if_m_per_n_s", "k_a_n_per_m"):
+            v = getattr(self, f)
+            _require(isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0, f"controller.{f}", "must be a finite number > 0")
+        _require(isinstance(self.k_pf_m_per_n, (int, float)) and math.isfinite(self.k_pf_m_per_n) and self.k_pf_m_per_n >= 0.0,
+                 "controller.k_pf_m_per_n", "must be a finite number >= 0")
+        _require(0.0 < self.stage_speed_mps <= 0.010, "controller.stage_speed_mps", "must be in (0, 0.010] m/s")
+        _require(self.stage_travel_m > 0.0, "controller.stage_travel_m", "must be > 0")
 
 
 @dataclass(frozen=True, slots=True)
@@ -155,9 +348,17 @@ class SafetyConfig:
     stop_timeout_s: float = 0.5  # ... or after this long braking (the hand may keep pushing)
     overrun_lag_s: float = 0.002
     overrun_streak_limit: int = 100  # consecutive late steps (20 ms at 5 kHz) -> fault
+    # Allowed speed towards a soft limit = distance / decel_time_s (10 mm/s from 3 mm out, 0 at it).
+    decel_time_s: float = 0.3
+    link_timeout_s: float = 0.02  # readings further apart than this (reading clock) -> LINK_LOST
+    limit_alarm_hold_s: float = 1.0  # a stroke/velocity-limit alarm is re-raised at most this often
 
     def validate(self) -> None:
         _require(0.0 < self.max_force_n <= 10.0, "safety.max_force_n", "must be in (0, 10] N")
+        for f in ("soft_margin_m", "brake_damping_n_s_per_m", "stop_vel_mps", "stop_timeout_s", "overrun_lag_s",
+                  "decel_time_s", "link_timeout_s", "limit_alarm_hold_s"):
+            _require(math.isfinite(getattr(self, f)) and getattr(self, f) > 0.0, f"safety.{f}", "must be a finite number > 0")
+        _require(self.overrun_streak_limit >= 1, "safety.overrun_streak_limit", "must be >= 1")
         _require(0.0 < self.max_vel_mps <= 0.010, "safety.max_vel_mps", "must be in (0, 0.010] m/s")
         _require(0.0 <= self.stroke_min_m < self.stroke_max_m <= 0.130, "safety.stroke_max_m",
                  "stroke must lie within 0-0.130 m")
@@ -203,6 +404,40 @@ class ApiConfig:
         _require(len(self.operator_token) >= 16, "api.operator_token", "must be at least 16 characters")
 
 
+DEFAULT_DATA_DIR = Path(__file__).resolve().parents[1] / "data"
+MCAP_COMPRESSIONS = ("lz4", "zstd", "none")
+
+
+@dataclass(frozen=True, slots=True)
+class RecordingConfig:
+    """Recorder: where the SQLite store and the MCAP files live and how often samples reach the disk.
+
+    `flush_period_s` bounds what a kill -9 loses: every poll ends the MCAP chunk in progress
+    and hands it to the OS. `fsync_period_s` bounds what a power loss loses (SQLite commits
+    are synchronous=FULL regardless). A backlog above `behind_fraction` of the sample ring
+    raises RECORDER_BEHIND.
+    """
+
+    enabled: bool = True
+    data_dir: str = ""  # "" = $NEEDLE_CONSOLE_DATA, else <repo>/data
+    flush_period_s: float = 0.005
+    fsync_period_s: float = 1.0
+    compression: str = "lz4"
+    behind_fraction: float = 0.5
+
+    @property
+    def data_path(self) -> Path:
+        return Path(self.data_dir) if self.data_dir else DEFAULT_DATA_DIR
+
+    def validate(self) -> None:
+        _require(0.0 < self.flush_period_s <= 0.015, "recording.flush_period_s",
+                 "must be in (0, 0.015] s (samples lost at a kill must stay <= 20 ms)")
+        _require(self.fsync_period_s > 0.0, "recording.fsync_period_s", "must be > 0")
+        _require(self.compression in MCAP_COMPRESSIONS, "recording.compression",
+                 f"must be one of {', '.join(MCAP_COMPRESSIONS)}")
+        _require(0.0 < self.behind_fraction < 1.0, "recording.behind_fraction", "must be in (0, 1)")
+
+
 def is_loopback(host: str) -> bool:
     return host in ("127.0.0.1", "localhost", "::1") or host.startswith("127.")
 
@@ -219,16 +454,19 @@ class Settings:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
     api: ApiConfig = field(default_factory=ApiConfig)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
     plant: str = "sim"
 
     def validate(self) -> "Settings":
         self.tissue.validate()
         self.device.validate()
+        self.hand.validate()
         self.operator.validate()
         self.controller.validate()
         self.safety.validate()
         self.loop.validate()
         self.api.validate()
+        self.recording.validate()
         return self
 
     @classmethod
@@ -240,8 +478,14 @@ class Settings:
         api_port: int | None = None,
         console_port: int | None = None,
         plant: str | None = None,
+        preset: str | None = None,
+        tissue_file: str | None = None,
     ) -> "Settings":
         """Environment, then CLI overrides, into one validated Settings.
+
+        `preset` (or NEEDLE_CONSOLE_PRESET) names a plant preset (brain-phantom, pork-ribs,
+        homogeneous: tissue + its operator and needle); `tissue_file` (TOML/JSON) replaces
+        the tissue. See backend/plant/presets.py.
 
         Binding beyond loopback requires NEEDLE_CONSOLE_TOKEN to be set explicitly, so a
         server reachable from the network never runs on a token nobody chose.
@@ -258,7 +502,14 @@ class Settings:
             supervisor_token=sup or secrets.token_urlsafe(24),
             operator_token=env.get("NEEDLE_CONSOLE_OPERATOR_TOKEN", "") or secrets.token_urlsafe(24),
         )
-        return cls(api=api, plant=plant or env.get("NEEDLE_CONSOLE_PLANT", "sim")).validate()
+        recording = RecordingConfig(data_dir=env.get("NEEDLE_CONSOLE_DATA", ""))
+        base = cls(api=api, recording=recording, plant=plant or env.get("NEEDLE_CONSOLE_PLANT", "sim"))
+        preset = preset or env.get("NEEDLE_CONSOLE_PRESET") or None
+        if preset is not None or tissue_file is not None:
+            from backend.plant.presets import apply_preset  # plant imports config: import here
+
+            base = apply_preset(base, preset, tissue_file)
+        return base.validate()
 
     def replace(self, **changes) -> "Settings":
         return dataclasses.replace(self, **changes).validate()

@@ -43,17 +43,27 @@ class FeedbackMode(IntEnum):
 
     TIP = 0  # F_e = F_t
     TIP_SHAFT = 1  # F_e = F_t + F_s
+    TRANSPARENT = 2  # alpha = 1, F_e = F_t + F_s: what a plain needle feels
+    STAGE = 3  # autonomous constant-velocity insertion (seed 000's motorised stage), no force feedback
 
     @property
     def label(self) -> str:
-        return "tip" if self is FeedbackMode.TIP else "tip+shaft"
+        return MODE_LABELS[self]
 
     @classmethod
     def parse(cls, text: str) -> "FeedbackMode":
         for mode in cls:
             if mode.label == text:
                 return mode
-        raise ValueError(f"unknown feedback mode {text!r}; expected 'tip' or 'tip+shaft'")
+        raise ValueError(f"unknown feedback mode {text!r}; expected one of {', '.join(MODE_LABELS.values())}")
+
+
+MODE_LABELS = {
+    FeedbackMode.TIP: "tip",
+    FeedbackMode.TIP_SHAFT: "tip+shaft",
+    FeedbackMode.TRANSPARENT: "transparent",
+    FeedbackMode.STAGE: "stage",
+}
 
 
 class SafetyState(IntEnum):
@@ -75,6 +85,20 @@ class EventKind(IntEnum):
     CONTROL = 6  # mode/alpha applied; code = FeedbackMode, value = alpha
     REJECTED = 7  # a command the loop refused; code = AlarmCode-like reason
     LOOP_STARTED = 8
+    # Detector events (backend/estimation/detectors.py); value = detector confidence in (0, 1).
+    CONTACT = 9  # tip met tissue
+    PUNCTURE = 10  # tip-force drop: a membrane or the surface tore
+    MEMBRANE_CONTACT = 11  # tip force rising against its cutting baseline
+    EXIT = 12  # tip left the far side (seed 000 phase III)
+    REPLAY = 13  # replay pacing changed or the recording ended; code = ReplayStatus, value = speed
+
+
+class ReplayStatus(IntEnum):
+    """State of a replay run's pacing (code of a REPLAY event; backend/runtime/pacing.py)."""
+
+    PLAYING = 0
+    PAUSED = 1
+    ENDED = 2  # the recording has no more samples: the loop holds the last one
 
 
 class AlarmCode(IntEnum):
@@ -90,6 +114,8 @@ class AlarmCode(IntEnum):
     ESTOP = 7
     STROKE_LIMIT = 8
     VELOCITY_LIMIT = 9
+    RECORDER_FAULT = 10  # disk full / I/O error while recording (raised by the API-side recorder)
+    RECORDER_BEHIND = 11  # the recorder fell behind the sample ring (data at risk)
 
 
 ALARM_PRIORITY = {  # 3 = high, 2 = medium, 1 = low
@@ -102,18 +128,25 @@ ALARM_PRIORITY = {  # 3 = high, 2 = medium, 1 = low
     AlarmCode.ESTOP: 3,
     AlarmCode.STROKE_LIMIT: 2,
     AlarmCode.VELOCITY_LIMIT: 2,
+    AlarmCode.RECORDER_FAULT: 3,
+    AlarmCode.RECORDER_BEHIND: 2,
 }
+
+# Alarms that report a limit acting on the command; they do not stop the device or latch.
+LIMIT_ALARMS = frozenset({AlarmCode.STROKE_LIMIT, AlarmCode.VELOCITY_LIMIT})
 
 ALARM_MESSAGES = {
     AlarmCode.NONFINITE_READING: "sensor reading is NaN or infinite",
     AlarmCode.SENSOR_SATURATED: "force sensor at full scale",
     AlarmCode.ENCODER_JUMP: "encoder position jumped further than the velocity limit allows",
-    AlarmCode.STALE_READING: "sensor reading is stale (sequence number repeated or old)",
+    AlarmCode.STALE_READING: "sensor reading is stale (sequence number or time not advancing by one step)",
     AlarmCode.LOOP_OVERRUN: "control loop fell behind real time for too many steps",
     AlarmCode.LINK_LOST: "link to the device lost",
     AlarmCode.ESTOP: "emergency stop pressed",
     AlarmCode.STROKE_LIMIT: "carriage reached the soft stroke limit",
     AlarmCode.VELOCITY_LIMIT: "carriage velocity above the 10 mm/s limit",
+    AlarmCode.RECORDER_FAULT: "recording failed (disk full or I/O error): insertion stopped, new trials refused",
+    AlarmCode.RECORDER_BEHIND: "recorder fell behind the 5 kHz data: samples at risk",
 }
 
 
@@ -129,6 +162,7 @@ class Reading:
         "seq", "t_s", "pos_m", "vel_mps", "tip_depth_m",
         "tip_force_n", "shaft_force_n", "hand_force_n", "actuator_force_n", "applied_force_n",
         "true_tip_force_n", "true_friction_n", "true_layer", "true_membrane_state",
+        "total_force_n", "true_punctures", "link_ok",
     )
 
     def __init__(self) -> None:
@@ -146,6 +180,13 @@ class Reading:
         self.true_friction_n = 0.0
         self.true_layer = -1  # -1 = air
         self.true_membrane_state = 0  # 0 intact/not reached, 1 tenting, 2 ruptured
+        # What a conventional needle's base sensor measures (tip + shaft); on a conventional
+        # needle tip_force_n and shaft_force_n are NaN (not measured) and this is the only force.
+        self.total_force_n = 0.0
+        self.true_punctures = 0  # fronts (surface, membranes) ruptured so far in this insertion
+        # Hook for a hardware plant: False when no fresh packet arrived within its timeout (the
+        # other fields then hold stale values). The safety supervisor trips LINK_LOST on it.
+        self.link_ok = True
 
 
 class Command:
@@ -179,12 +220,21 @@ SAMPLE_FIELDS: tuple[tuple[str, str], ...] = (
     ("true_friction_n", "<f8"),
     ("true_layer", "<i4"),
     ("true_membrane_state", "<i4"),
+    # Friction estimator (backend/estimation/friction.py) from the total force only.
+    ("est_friction_n", "<f8"),
+    ("est_tip_force_n", "<f8"),
+    ("est_disturbance_n", "<f8"),  # observer disturbance w (N)
+    ("est_param_n_per_m2", "<f8"),  # RLS estimate of Delta(mu P)
+    ("est_friction_error_n", "<f8"),  # est - measured shaft force (coaxial needle); tip error is its negative
+    # Base-sensor total force the estimator reads: recorded so a replay feeds it the same input.
+    ("total_force_n", "<f8"),
 )
 SAMPLE_DTYPE = np.dtype(list(SAMPLE_FIELDS))
 
 # Channels a display may see (no ground truth): decimated with min/max per bucket.
 DISPLAY_CHANNELS: tuple[str, ...] = (
     "pos_m", "tip_depth_m", "tip_force_n", "shaft_force_n", "hand_force_n", "actuator_force_n",
+    "est_friction_n", "est_tip_force_n", "est_friction_error_n",
 )
 
 EVENT_FIELDS: tuple[tuple[str, str], ...] = (
@@ -209,6 +259,7 @@ class RejectReason(IntEnum):
     FAULT_PRESENT = 3
     UNKNOWN_COMMAND = 4
     INVALID_VALUE = 5
+    UNSTABLE = 6  # refused by the stability guard (backend/control/stability.py); event value = alpha limit
 
 
 REJECT_MESSAGES = {
@@ -217,6 +268,7 @@ REJECT_MESSAGES = {
     RejectReason.FAULT_PRESENT: "the fault is still present; clear it before acknowledging",
     RejectReason.UNKNOWN_COMMAND: "unknown command",
     RejectReason.INVALID_VALUE: "invalid value",
+    RejectReason.UNSTABLE: "refused by the stability guard: alpha above the stability limit (event value)",
 }
 
 
@@ -236,3 +288,7 @@ class LoopStats:
     step_us_median: float
     step_us_p99: float
     heartbeat_age_s: float
+    # When loop time 0 was: CLOCK_MONOTONIC seconds (same machine) and Unix seconds (anywhere).
+    # A sample at loop time t was due at epoch + t, so "now - (epoch + t)" bounds its latency.
+    epoch_monotonic_s: float = 0.0
+    epoch_wall_s: float = 0.0

@@ -2,6 +2,14 @@
 
 A client of the backend API: telemetry comes in over WS /api/stream, presses go out as
 POST /api/press with the operator token.
+
+Blinded trials (issue 7): while a trial session is active the API sends the operator no
+telemetry frames, only "trial k of n", the ready/running state and the operator's own
+presses. The console then says so ("blinded trial: force display hidden") instead of
+looking frozen, and hides the needle depth, the force graph and the needle in the 3D view
+too: across trials the depth at which the tip stops or the press lands would reveal the
+membrane depth (a factor of the design), and seed 001 covered the phantom for the same
+reason. Press acknowledgements then carry no depth either.
 """
 
 from __future__ import annotations
@@ -15,12 +23,16 @@ import time
 
 import viser
 
-from backend.api.schemas import EventMsg, FrameMsg, HelloMsg
+from backend.api.schemas import EventMsg, FrameMsg, HelloMsg, ReplayState, TrialStatusMsg
 from console.client import ApiError, BackendClient
 from console.graphs import ForceGraph
 from console.scene import NeedleScene
 
 RENDER_HZ = 15.0
+# Stream event kinds marked in the graph and at their depth in the 3D view (phase changes and detections).
+MARKED_KINDS = frozenset({"phase", "contact", "puncture", "membrane_contact", "exit"})
+# Replay runs (hello.replay set): speed choices offered (the API accepts x0.25-x8).
+REPLAY_SPEEDS = {"x0.25": 0.25, "x0.5": 0.5, "x1": 1.0, "x2": 2.0, "x4": 4.0, "x8": 8.0}
 
 
 class ConsoleApp:
@@ -38,11 +50,21 @@ class ConsoleApp:
         self._phase = "—"
         self._link = "connecting"
         self._alarm: str | None = None
+        self._blinded = False  # a trial session is active (set from the stream's `trial` messages)
         self._dirty = True
         gui = self.server.gui
+        # Blinded trial banner: "trial k of n" and ready/running only (the API sends no condition to operators).
+        self.trial = gui.add_markdown("")
         self.status = gui.add_markdown("Connecting to the backend…")
         self.button = gui.add_button("Membrane detected", color="red", hint="Press as soon as you feel a membrane")
         self.ack = gui.add_markdown("No press yet.")
+        # Replay controls: hidden unless the backend's hello says it replays a recording.
+        self._replay: ReplayState | None = None
+        self.replay_speed = gui.add_dropdown("Replay speed", tuple(REPLAY_SPEEDS), initial_value="x1", visible=False)
+        self.replay_pause = gui.add_button("Pause replay", visible=False)
+        self.replay_speed.on_update(lambda _event: self._set_replay(speed=REPLAY_SPEEDS[self.replay_speed.value]))
+        self.replay_pause.on_click(lambda _event: self._set_replay(
+            paused=self._replay is not None and self._replay.status == "playing"))
         self.graph = ForceGraph(self.server)
         self.scene = NeedleScene(self.server)
         self.button.on_click(lambda _event: self._press())
@@ -54,25 +76,68 @@ class ConsoleApp:
         except (ApiError, OSError, Exception) as exc:  # noqa: BLE001 - shown to the user, never swallowed
             self.ack.content = f"**Press not recorded:** {exc}"
             return
-        self.ack.content = (f"**Press #{ack.press_id} acknowledged** at needle depth "
-                            f"**{ack.tip_depth_m * 1e3:.2f} mm** (loop time {ack.loop_time_s:.3f} s)")
+        self.ack.content = press_ack_text(ack.press_id, ack.tip_depth_m, ack.loop_time_s, self._blinded)
+
+    def _set_replay(self, speed: float | None = None, paused: bool | None = None) -> None:
+        cur = self._replay
+        if cur is None or (speed is not None and speed == cur.speed and paused is None):
+            return  # not a replay, or the dropdown echoing a speed the backend already has
+        try:
+            self._show_replay(self.client.replay(speed=speed, paused=paused))
+        except (ApiError, OSError, Exception) as exc:  # noqa: BLE001 - shown to the user, never swallowed
+            self.ack.content = f"**Replay control failed:** {exc}"
+
+    def _show_replay(self, st: ReplayState) -> None:
+        with self._lock:
+            self._replay = st
+            self._dirty = True
+        self.replay_pause.label = "Resume replay" if st.status != "playing" else "Pause replay"
+        self.replay_pause.disabled = st.status == "ended"
+        label = next((k for k, v in REPLAY_SPEEDS.items() if v == st.speed), None)
+        if label is not None and self.replay_speed.value != label:
+            self.replay_speed.value = label
 
     def _on_message(self, msg) -> None:
         if isinstance(msg, FrameMsg):
+            if self._blinded:
+                return  # the API sends none to a blinded operator; never show one that slipped through
             self.graph.add(msg)
             with self._lock:
                 self._last = msg.last
                 self._phase = msg.last.phase
                 self._dirty = True
         elif isinstance(msg, EventMsg):
+            if msg.kind in MARKED_KINDS and not self._blinded:
+                self.graph.add_event(msg.t_s)
+                self.scene.add_event_marker(msg.seq, msg.label, msg.tip_depth_m, msg.kind != "phase")
+            if msg.kind == "replay" and self._replay is not None:
+                self._show_replay(self._replay.model_copy(
+                    update={"status": msg.label, "speed": msg.value, "loop_time_s": msg.t_s}))
             with self._lock:
                 if msg.kind in ("alarm", "estop"):
                     self._alarm = f"{msg.priority} priority: {msg.message}"
                 elif msg.kind == "alarm_ack":
                     self._alarm = None
                 self._dirty = True
+        elif isinstance(msg, TrialStatusMsg):
+            self.trial.content = trial_banner(msg)
+            with self._lock:
+                if msg.active != self._blinded:
+                    self._blinded = msg.active
+                    if msg.active:  # event depths would reveal the membrane's
+                        self.graph.clear_events()
+                        self.scene.clear_event_markers()
+                    self._last = None  # nothing from before the session is shown during it
+                    self._dirty = True
+                    self.ack.content = "No press yet in this session." if msg.active else "No press yet."
         elif isinstance(msg, HelloMsg):
             self.scene.configure(msg.tissue_thickness_m, msg.tip_to_shaft_m)
+            self.replay_speed.visible = self.replay_pause.visible = msg.replay is not None
+            if msg.replay is not None:
+                self._show_replay(msg.replay)
+            else:
+                with self._lock:
+                    self._replay = None
 
     def _on_status(self, text: str) -> None:
         with self._lock:
@@ -83,10 +148,16 @@ class ConsoleApp:
     def _render(self) -> None:
         with self._lock:
             last, link, alarm, dirty = self._last, self._link, self._alarm, self._dirty
+            blinded = self._blinded
+            replay = self._replay
             self._dirty = False
         if not dirty:
             return
-        if last is not None:
+        self.graph.plot.visible = not blinded
+        self.scene.set_needle_visible(not blinded)
+        if blinded:
+            lines = [BLINDED_TEXT]
+        elif last is not None:
             self.scene.set_tip_depth(last.tip_depth_m)
             lines = [
                 f"### Needle depth: {last.tip_depth_m * 1e3:.2f} mm",
@@ -97,6 +168,8 @@ class ConsoleApp:
             ]
         else:
             lines = ["Waiting for telemetry…"]
+        if replay is not None:
+            lines.insert(0, replay_text(replay))
         if alarm:
             lines.append(f"**ALARM ({alarm})** — acknowledge on the supervisor page")
         lines.append(f"<small>backend link: {link}</small>")
@@ -118,6 +191,39 @@ class ConsoleApp:
         self.stop.set()
         reader.join(timeout=1.0)
         self.server.stop()
+
+
+BLINDED_TEXT = ("### Blinded trial: force display hidden\n\n"
+                "Needle depth, forces, phase and the needle's position are hidden while the study runs; "
+                "the supervisor sees them. Press **Membrane detected** when you feel the membrane.")
+_STATE_TEXT = {"pending": "waiting for the supervisor", "ready": "ready: wait for the start",
+               "running": "running: insert now", "scoring": "finished: scoring", "done": "done",
+               "aborted": "aborted"}
+
+
+def trial_banner(msg: TrialStatusMsg) -> str:
+    """'Trial k of n', the state and the operator's own press count (never the condition)."""
+    if not msg.active:
+        return ""
+    kind = "Practice trial" if msg.practice else "Trial"
+    return (f"## {kind} {msg.trial} of {msg.n_trials} · {_STATE_TEXT.get(msg.state, msg.state)}\n\n"
+            f"Your presses this trial: {msg.presses}")
+
+
+def replay_text(st: ReplayState) -> str:
+    """The replay banner: what is shown is a recording (no device is driven), its speed and state."""
+    name = st.file.rsplit("/", 1)[-1]
+    if st.status == "ended":
+        return f"**REPLAY** of {name} ended: holding the last sample (loop time {st.loop_time_s:.2f} s)"
+    return f"**REPLAY** of {name} · x{st.speed:g} · {st.status} (recorded data, no device is driven)"
+
+
+def press_ack_text(press_id: int, tip_depth_m: float, loop_time_s: float, blinded: bool) -> str:
+    """The on-screen acknowledgement; without the depth while blinded (it would reveal the membrane's)."""
+    if blinded:
+        return f"**Press #{press_id} acknowledged** (loop time {loop_time_s:.3f} s)"
+    return (f"**Press #{press_id} acknowledged** at needle depth "
+            f"**{tip_depth_m * 1e3:.2f} mm** (loop time {loop_time_s:.3f} s)")
 
 
 def main(argv: list[str] | None = None) -> int:

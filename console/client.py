@@ -15,7 +15,7 @@ import httpx
 from pydantic import TypeAdapter
 from websockets.sync.client import connect
 
-from backend.api.schemas import PressAck, StreamMsg
+from backend.api.schemas import PressAck, ReplayState, StreamMsg
 
 _STREAM = TypeAdapter(StreamMsg)
 
@@ -56,6 +56,11 @@ class BackendClient:
 
     def press(self) -> PressAck:
         return PressAck.model_validate(self._check(self._http.post("/api/press")))
+
+    def replay(self, speed: float | None = None, paused: bool | None = None) -> ReplayState:
+        """POST /api/replay (replay runs only): omitted arguments stay as they are."""
+        body = {k: v for k, v in (("speed", speed), ("paused", paused)) if v is not None}
+        return ReplayState.model_validate(self._check(self._http.post("/api/replay", json=body)))
 
     def state(self) -> dict:
         return self._check(self._http.get("/api/state"))

@@ -53,21 +53,13 @@ async function poll() {
   }
 }
 
-function connect() {
-  const proto = location.protocol === "https:" ? "wss" : "ws";
-  const ws = new WebSocket(`${proto}://${location.host}/api/stream?token=${encodeURIComponent(token)}`);
-  ws.onopen = () => { $("link").textContent = "stream: connected"; $("link").className = "badge ok"; };
-  ws.onclose = () => {
-    $("link").textContent = "stream: reconnecting"; $("link").className = "badge bad";
-    setTimeout(connect, 1000);
-  };
-  ws.onmessage = (m) => {
-    const msg = JSON.parse(m.data);
-    if (msg.type === "frame") renderSample(msg.last);
-    else if (msg.type === "event") addEvent(msg);
-  };
+function onMessage(msg) {
+  if (msg.type === "frame") renderSample(msg.last);
+  else if (msg.type === "event") addEvent(msg);
 }
 
+// The supervisor page (blinded trials) needs the supervisor token; pass on the one given here.
+$("supervisor-link").href = "supervisor.html?token=" + encodeURIComponent(token);
 poll();
 setInterval(poll, 1000);
-connect();
+openStream(token, onMessage);

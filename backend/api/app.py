@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
+import sys
 from pathlib import Path
 
 import math
@@ -17,10 +19,15 @@ from fastapi.staticfiles import StaticFiles
 from backend import __version__
 from backend.api.auth import TokenTable
 from backend.api.deps import Runtime
-from backend.api.routes import commands, stream, system
+from backend.api.routes import commands, replay, samples, stream, system, trials
 from backend.api.stream import TelemetryHub
 from backend.config import Settings
+from backend.trials.manager import TrialManager
 from backend.runtime.loop import LoopProcess
+from backend.recording.recorder import Recorder
+from backend.recording.store import StoreError
+from backend.trials.persist import TrialStore
+from backend.runtime.kernel import CMD_ALARM
 
 def _json_safe(value):
     """Replace NaN/Inf (which JSON cannot carry) by their text, recursively."""
@@ -38,6 +45,11 @@ async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResp
     return JSONResponse({"detail": _json_safe(jsonable_encoder(exc.errors()))}, status_code=422)
 
 
+async def _store_error(_: Request, exc: StoreError) -> JSONResponse:
+    # A trial change that could not be committed was undone (backend/trials/manager.py).
+    return JSONResponse({"detail": f"not recorded: {exc}"}, status_code=503)
+
+
 DEFAULT_STATIC = Path(__file__).resolve().parents[2] / "static"
 
 
@@ -50,11 +62,34 @@ def create_app(settings: Settings) -> FastAPI:
         await asyncio.get_running_loop().run_in_executor(None, loop.start)
         hub = TelemetryHub(loop.telemetry, frame_rate_hz=settings.api.frame_rate_hz,
                            bucket_samples=settings.api.bucket_samples)
+        recorder = None
+        if settings.recording.enabled:
+            # Recorder faults reach the loop as an alarm command (never blocking it).
+            recorder = Recorder(settings, loop.telemetry, pid=os.getpid(),
+                                raise_alarm=lambda code: loop.send(CMD_ALARM, hub.new_cmd_id(), float(code)))
+            try:
+                await asyncio.get_running_loop().run_in_executor(None, recorder.start)
+            except BaseException:
+                loop.stop()
+                raise
         app.state.runtime = Runtime(
             settings=settings, loop=loop, hub=hub,
             tokens=TokenTable(operator_token=settings.api.operator_token,
                               supervisor_token=settings.api.supervisor_token),
+            recorder=recorder,
         )
+        if recorder is not None and recorder.store is not None:
+            # Trial sessions persist in the study store; earlier ones are listed again.
+            trial_store = TrialStore(recorder.store, recorder.run_id, lambda: recorder.recording_id or None)
+            for sid in app.state.trials.attach(trial_store):
+                print(f"trials: session {sid} was active when the backend stopped; closed as interrupted",
+                      file=sys.stderr, flush=True)
+            for err in trial_store.load_errors:
+                print(f"trials: {err}", file=sys.stderr, flush=True)
+        # Trial sessions: blind the operator role while one is active; capture the running trial.
+        hub.blind_operator = lambda: app.state.trials.blinded
+        hub.sample_sinks.append(app.state.trials.on_samples)
+        app.state.trial_status = lambda role: trials.status_msg(app.state.trials, role)
         pump = asyncio.create_task(hub.run(), name="telemetry-pump")
         try:
             yield
@@ -63,15 +98,23 @@ def create_app(settings: Settings) -> FastAPI:
             with contextlib.suppress(asyncio.CancelledError):
                 await pump
             app.state.runtime = None
+            if recorder is not None:
+                recorder.stop()  # before the loop releases the shared memory it reads
             loop.stop()
 
     app = FastAPI(title="needle-console", version=__version__, lifespan=lifespan,
                   description="Coaxial needle insertion assistant: loop state, commands and telemetry stream.")
     app.state.runtime = None
+    app.state.trials = TrialManager()  # the lifespan attaches the study store when recording
+    app.state.trial_status = None
     app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StoreError, _store_error)
     app.include_router(system.router)
     app.include_router(commands.router)
     app.include_router(stream.router)
+    app.include_router(samples.router)
+    app.include_router(trials.router)
+    app.include_router(replay.router)
     static_dir = Path(settings.api.static_dir) if settings.api.static_dir else DEFAULT_STATIC
     if static_dir.is_dir():
         app.mount("/", StaticFiles(directory=static_dir, html=True), name="static")

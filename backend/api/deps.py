@@ -11,6 +11,7 @@ from backend.api.auth import Role, TokenTable
 from backend.api.stream import TelemetryHub
 from backend.config import Settings
 from backend.runtime.loop import LoopProcess
+from backend.recording.recorder import Recorder
 
 
 @dataclass(frozen=True, slots=True)
@@ -21,6 +22,7 @@ class Runtime:
     loop: LoopProcess
     hub: TelemetryHub
     tokens: TokenTable
+    recorder: Recorder | None = None  # None when recording is disabled
 
 
 def get_runtime(request: Request) -> Runtime:

@@ -49,27 +49,29 @@ class SampleView(_Model):
     command_force_n: float
     phase: str
     safety: Literal["normal", "stopping", "safe"]
-    mode: Literal["tip", "tip+shaft"]
+    mode: Literal["tip", "tip+shaft", "transparent", "stage"]
     alpha: float
 
 
 class State(_Model):
-    """GET /api/state."""
+    """GET /api/state. For the operator role while a trial session is active (`blinded`), the
+    needle, force, phase and controller fields are None: they would reveal the condition."""
 
     loop_time_s: float
     seq: int = Field(description="sequence number of the latest sample")
-    pos_m: float
-    tip_depth_m: float
-    tip_force_n: float
-    shaft_force_n: float
-    hand_force_n: float
-    actuator_force_n: float
-    phase: str
-    mode: Literal["tip", "tip+shaft"]
-    alpha: float
+    pos_m: float | None
+    tip_depth_m: float | None
+    tip_force_n: float | None
+    shaft_force_n: float | None
+    hand_force_n: float | None
+    actuator_force_n: float | None
+    phase: str | None
+    mode: Literal["tip", "tip+shaft", "transparent", "stage"] | None
+    alpha: float | None
     safety: SafetyModel
     loop: LoopStats
     presses: int
+    blinded: bool = False
 
 
 class EventMsg(_Model):
@@ -83,7 +85,7 @@ class EventMsg(_Model):
     sample_seq: int
     pos_m: float
     tip_depth_m: float
-    value: float
+    value: float = Field(description="kind-specific: alpha, alarm priority, press id, detector confidence (0-1)")
     priority: Literal["high", "medium", "low"] | None = None
     message: str = ""
     cmd_id: int = 0
@@ -107,6 +109,23 @@ class FrameMsg(_Model):
     last: SampleView
 
 
+class ReplayState(_Model):
+    """GET/POST /api/replay and the stream's hello: pacing of a replay run (loop time advances at
+    `speed` x wall time while `status` is playing). The replayed plant has no actuator."""
+
+    file: str = Field(description="the recording being replayed")
+    status: Literal["playing", "paused", "ended"]
+    speed: float = Field(description="loop seconds per wall second")
+    loop_time_s: float = Field(description="recorded loop time of the newest replayed sample")
+
+
+class ReplayRequest(_Model):
+    """POST /api/replay: change speed and/or pause (omitted fields are left as they are)."""
+
+    speed: float | None = Field(None, ge=0.25, le=8.0, allow_inf_nan=False, description="x0.25 - x8")
+    paused: bool | None = None
+
+
 class HelloMsg(_Model):
     type: Literal["hello"] = "hello"
     protocol: int = PROTOCOL_VERSION
@@ -120,9 +139,62 @@ class HelloMsg(_Model):
     tissue_thickness_m: float
     stroke_m: float
     tip_to_shaft_m: float
+    replay: ReplayState | None = Field(None, description="set when the backend replays a recording (no actuator)")
 
 
-StreamMsg = Annotated[Union[HelloMsg, FrameMsg, EventMsg], Field(discriminator="type")]
+class ConditionModel(_Model):
+    """One trial's condition (supervisor only: the operator is blinded to it)."""
+
+    feedback: Literal["tip", "tip+shaft"]
+    membrane_thickness_mm: float
+    membrane_depth_mm: float
+    alpha: float
+
+
+class TrialStatusMsg(_Model):
+    """Trial status on the stream and from GET /api/trials/current. For the operator role
+    `condition`, `phantom` and `abort_reason` are always None: it sees "trial k of n",
+    the state and its own presses."""
+
+    type: Literal["trial"] = "trial"
+    session_id: str | None
+    active: bool
+    trial: int = Field(description="k in 'trial k of n' (1-based); 0 before the first")
+    n_trials: int
+    practice: bool = False
+    state: Literal["pending", "ready", "running", "scoring", "done", "aborted"]
+    presses: int = 0
+    condition: ConditionModel | None = None
+    phantom: str | None = Field(None, description="what the supervisor must mount/confirm before the start")
+    phantom_confirmed: bool = False
+    abort_reason: str | None = None
+
+
+class ScoreMsg(_Model):
+    """A trial's score (seed 001 Fig. 7a events; loop times s, depths m; None = did not happen).
+    Sent to the supervisor role only."""
+
+    type: Literal["score"] = "score"
+    session_id: str
+    trial: int
+    condition: ConditionModel
+    source: Literal["simulation-truth", "tip-force-events"]
+    outcome: Literal["success", "false_positive", "overshoot", "miss"]
+    t_a_s: float | None
+    t_b_s: float | None
+    t_c_s: float | None
+    t_e_s: float | None
+    depth_c_m: float | None
+    depth_e_m: float | None
+    press_t_s: list[float]
+    time_to_membrane_s: float | None
+    pressing_velocity_mps: float | None
+    peak_tip_force_n: float
+    peak_hand_force_n: float
+    overshoot_depth_m: float | None
+
+
+StreamMsg = Annotated[Union[HelloMsg, FrameMsg, EventMsg, TrialStatusMsg, ScoreMsg], Field(discriminator="type")]
 
 
 class StreamEnvelope(_Model):
@@ -143,8 +215,12 @@ class PressAck(_Model):
 
 
 class ControlRequest(_Model):
-    mode: Literal["tip", "tip+shaft"]
+    mode: Literal["tip", "tip+shaft", "transparent", "stage"]
     alpha: float = Field(ge=1.0, le=40.0, allow_inf_nan=False, description="force scaling gain, 1-40")
+    # Optional admittance gains (seed 001 eq. 1-2; omitted = unchanged); the stability guard checks the set.
+    k_if_m_per_n_s: float | None = Field(None, gt=0.0, allow_inf_nan=False, description="integral gain, m/(N s)")
+    k_pf_m_per_n: float | None = Field(None, ge=0.0, allow_inf_nan=False, description="proportional gain, m/N")
+    k_a_n_per_m: float | None = Field(None, gt=0.0, allow_inf_nan=False, description="actuator stiffness, N/m")
 
     @field_validator("alpha")
     @classmethod
@@ -159,5 +235,51 @@ class CommandAck(_Model):
     event: EventMsg
 
 
+class SampleRange(_Model):
+    """GET /api/samples: full-rate columns for [from_seq, to_seq] (display channels only)."""
+
+    from_seq: int
+    to_seq: int
+    seq: list[int]
+    t_s: list[float]
+    channels: dict[str, list[float]]
+
+
 class ErrorBody(_Model):
     detail: str
+
+
+class SessionCreate(_Model):
+    """POST /api/trials/sessions (supervisor). Codes are pseudonyms such as 'P07', never names."""
+
+    participant: str = Field(max_length=16)
+    operator: str = Field(max_length=16)
+    protocol: str = Field("seed001", max_length=256, description="built-in name or path to a .toml file")
+    seed: int | None = Field(None, ge=0, le=2**63 - 1, description="schedule seed; drawn and recorded when omitted")
+
+
+class SessionInfo(_Model):
+    session_id: str
+    participant: str
+    operator: str
+    protocol: str
+    protocol_sha256: str
+    seed: int
+    n_trials: int
+    software_version: str
+    config_sha256: str
+    created_wall_s: float
+    active: bool
+
+
+class ScheduleEntry(_Model):
+    trial: int
+    practice: bool
+    state: Literal["pending", "ready", "running", "scoring", "done", "aborted"]
+    condition: ConditionModel
+    outcome: str | None = None
+    abort_reason: str | None = None
+
+
+class AbortRequest(_Model):
+    reason: str = Field(min_length=1, max_length=500)

@@ -20,12 +20,16 @@ from backend import __version__
 from backend.api.schemas import ChannelBuckets, EventMsg, FrameMsg, SampleView
 from backend.runtime.ring import Telemetry
 from backend.types import (
-    ALARM_MESSAGES, ALARM_PRIORITY, DISPLAY_CHANNELS, PHASE_LABELS, REJECT_MESSAGES, AlarmCode, EventKind,
-    FeedbackMode, Phase, RejectReason, SafetyState,
+    ALARM_MESSAGES, ALARM_PRIORITY, DISPLAY_CHANNELS, LIMIT_ALARMS, PHASE_LABELS, REJECT_MESSAGES, AlarmCode, EventKind,
+    FeedbackMode, Phase, RejectReason, ReplayStatus, SafetyState,
 )
 
 _PRIORITY = {3: "high", 2: "medium", 1: "low"}
+# Detector events: value = confidence in (0, 1) (backend/estimation/detectors.py).
+DETECTION_LABELS = {EventKind.CONTACT: "contact", EventKind.PUNCTURE: "puncture",
+                    EventKind.MEMBRANE_CONTACT: "membrane-contact", EventKind.EXIT: "exit"}
 SAFETY_LABELS = {SafetyState.NORMAL: "normal", SafetyState.STOPPING: "stopping", SafetyState.SAFE: "safe"}
+REPLAY_LABELS = {ReplayStatus.PLAYING: "playing", ReplayStatus.PAUSED: "paused", ReplayStatus.ENDED: "ended"}
 
 
 def decimate(values: np.ndarray, bucket: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -83,6 +87,14 @@ def event_msg(row: np.void) -> EventMsg:
     elif kind == EventKind.LOOP_STARTED:
         label = "loop-started"
         message = "control loop started"
+    elif kind == EventKind.REPLAY:
+        label = REPLAY_LABELS[ReplayStatus(code)]
+        message = (f"replay ended at loop time {float(row['t_s']):.3f} s: holding the last sample"
+                   if code == ReplayStatus.ENDED else f"replay {label} at x{float(row['value']):g}")
+    elif kind in DETECTION_LABELS:
+        label = DETECTION_LABELS[kind]
+        message = (f"{label} detected at depth {float(row['tip_depth_m']) * 1e3:.2f} mm "
+                   f"(confidence {float(row['value']):.2f})")
     return EventMsg(
         seq=int(row["seq"]), kind=kind.name.lower(), label=label, t_s=float(row["t_s"]),
         sample_seq=int(row["sample_seq"]), pos_m=float(row["pos_m"]), tip_depth_m=float(row["tip_depth_m"]),
@@ -108,6 +120,7 @@ class StreamClient:
     """Per-client outbox: frames may be dropped when the client lags, events never."""
 
     max_frames: int = 30
+    role: str = "supervisor"  # "operator" clients are blinded while a trial session is active
     frames: collections.deque = field(default_factory=collections.deque)
     events: collections.deque = field(default_factory=lambda: collections.deque(maxlen=100_000))
     dropped: int = 0
@@ -140,6 +153,20 @@ class StreamClient:
         return out
 
 
+# While a trial session is active the operator role gets no frames and only these event kinds
+# (its own presses and safety), so neither condition nor membrane cues reach it (issue 7 blinding).
+OPERATOR_BLINDED_KINDS = frozenset({"press", "alarm", "estop", "alarm_ack", "loop_started", "rejected"})
+
+
+def operator_may_see(msg, blinded: bool) -> bool:
+    """Role filter for the operator: everything when not blinded; else trial status and safety/press events."""
+    if not blinded:
+        return msg.type != "score"
+    if msg.type == "event":
+        return msg.kind in OPERATOR_BLINDED_KINDS
+    return msg.type in ("hello", "trial")
+
+
 class TelemetryHub:
     """Reads the rings for the whole API process; REST handlers and WebSocket clients read from it."""
 
@@ -151,6 +178,9 @@ class TelemetryHub:
         self.recent_events: collections.deque[EventMsg] = collections.deque(maxlen=1000)
         self.presses = 0
         self.active_alarm: AlarmCode | None = None
+        # Replay runs: pacing as last answered by the loop (REPLAY events); the loop starts at x1, playing.
+        self.replay_speed = 1.0
+        self.replay_status = ReplayStatus.PLAYING
         self._waiters: dict[int, asyncio.Future] = {}
         self._cmd_ids = itertools.count(1)
         self._sample_cursor = telemetry.samples.head
@@ -158,6 +188,9 @@ class TelemetryHub:
         self._pending: list[np.ndarray] = []
         self._pending_lost = 0
         self.version = __version__
+        # Trial sessions (backend/trials/manager.py): blinding flag and the running trial's sample sink.
+        self.blind_operator = lambda: False
+        self.sample_sinks: list = []
 
     def new_cmd_id(self) -> int:
         return next(self._cmd_ids)
@@ -184,13 +217,19 @@ class TelemetryHub:
             kind = int(row["kind"])
             if kind == EventKind.PRESS:
                 self.presses += 1
-            elif kind in (EventKind.ALARM, EventKind.ESTOP) and self.active_alarm is None:
+            elif (kind in (EventKind.ALARM, EventKind.ESTOP) and self.active_alarm is None
+                  and int(row["code"]) not in LIMIT_ALARMS):  # limit warnings do not latch
                 self.active_alarm = AlarmCode(int(row["code"]))
             elif kind == EventKind.ALARM_ACK:
                 self.active_alarm = None
+            elif kind == EventKind.REPLAY:
+                self.replay_status = ReplayStatus(int(row["code"]))
+                self.replay_speed = float(row["value"])
             self.recent_events.append(msg)
+            blinded = self.blind_operator()
             for c in self.clients:
-                c.put_event(msg)
+                if c.role != "operator" or operator_may_see(msg, blinded):
+                    c.put_event(msg)
             fut = self._waiters.pop(msg.cmd_id, None) if msg.cmd_id else None
             if fut is not None and not fut.done():
                 fut.set_result(msg)
@@ -203,6 +242,8 @@ class TelemetryHub:
             self._pending_lost += lost
         if len(rows):
             self._pending.append(rows)
+            for sink in self.sample_sinks:
+                sink(rows)
         if flush:
             self._flush()
 
@@ -217,8 +258,17 @@ class TelemetryHub:
         self._pending = []
         frame = build_frame(rows, self.bucket, self._pending_lost)
         self._pending_lost = 0
+        blinded = self.blind_operator()
         for c in self.clients:
-            c.put_frame(frame)
+            if c.role != "operator" or not blinded:
+                c.put_frame(frame)
+
+    def publish(self, msg, operator_msg=None) -> None:
+        """Send a trial/score message: `msg` to supervisors, `operator_msg` (None = nothing) to operators."""
+        for c in self.clients:
+            m = msg if c.role != "operator" else operator_msg
+            if m is not None:
+                c.put_event(m)
 
     async def run(self) -> None:
         """Pump forever (cancelled at shutdown)."""

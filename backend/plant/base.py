@@ -30,13 +30,23 @@ class Plant(Protocol):
     def close(self) -> None: ...
 
 
-PLANTS = ("sim",)
+PLANTS = ("sim", "replay")
 
 
-def make_plant(name: str, settings: "Settings") -> Plant:
-    """Build the plant called `name` from validated settings."""
+def make_plant(name: str, settings: "Settings", source: str | None = None) -> Plant:
+    """Build the plant called `name` from validated settings.
+
+    "replay" plays a recording back: `source` (or the name's form "replay:FILE") is the MCAP file.
+    """
     if name == "sim":
         from backend.plant.sim import SimPlant
 
         return SimPlant(settings)
+    if name == "replay" or name.startswith("replay:"):
+        from backend.plant.replay import ReplayPlant
+
+        path = source or name.partition(":")[2]
+        if not path:
+            raise PlantError("plant: replay needs a recording file (replay:FILE)")
+        return ReplayPlant.from_file(path)
     raise PlantError(f"plant: unknown plant {name!r}; expected one of {', '.join(PLANTS)}")

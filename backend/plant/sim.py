@@ -1,24 +1,24 @@
-"""Simulated coaxial needle robot in tissue: carriage + hand + tissue + sensors, fixed dt.
+"""Simulated coaxial needle robot in tissue: operator + device + tissue + instruments, fixed dt.
 
-The hand holds the handle rigidly (its inertia shows up in the measured hand force, as on
-the real device); the carriage is driven by the actuator and resisted by tip force, shaft
-friction and motor damping. Integration is linearly-implicit Euler: the velocity-dependent
-tissue forces (tanh stick/slip, cutting damping) are stiff at dt = 0.2 ms, so their
-velocity derivative goes on the left-hand side, which keeps every step stable.
+Glue only: the physics is in plant/device.py (bodies, sensor beams, integration) and
+plant/tissue.py (force law), the instruments (calibration noise, full-scale saturation, the
+0.01 mm encoder and its 10 Hz low-passed velocity) in plant/sensors.py, all flat-array
+functions (numba-compiled when available) joined in plant/batch.py; the operator policy in
+plant/operator.py. This module keeps their arrays and the noise stream and fills the one
+Reading. Deterministic for a given seed.
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from backend.config import Settings
-from backend.plant.operator import CyclingOperator
-from backend.plant.tissue import LayeredTissue
+from backend.plant import batch, device, sensors, tissue
+from backend.plant.operator import make_operator
 from backend.types import Command, Reading
 
-_NOISE_BLOCK = 8192
+_plant_step = batch.plant_step
+_X_C, _X_H, _V_H = device.X_C, device.X_H, device.V_H
 
 
 class SimPlant:
@@ -26,103 +26,144 @@ class SimPlant:
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
-        self.device = settings.device
-        self.hand = settings.hand
-        self.tissue = LayeredTissue(settings.tissue)
-        self.operator = CyclingOperator(settings.operator)
+        dev = self.device = settings.device
+        self.coaxial = dev.needle == "coaxial"
+        self.tp = tissue.pack_tissue(settings.tissue, device.shaft_offset_m(dev))
+        self.ts = tissue.new_state(self.tp)
+        self.dp = device.pack_device(dev, settings.hand, settings.tissue, settings.operator)
+        self.ds = device.new_state(settings.operator.start_pos_m)
+        self.out = np.zeros(device.N_OUT)
+        self.sp = sensors.pack_sensors(dev, settings.tissue)
+        self.ss = np.zeros(sensors.N_SS)
+        self.meas = np.zeros(sensors.N_MEAS)
+        self._k = sensors.noise_per_sample(self.sp)
+        self.operator = make_operator(settings.operator)
         self.reading = Reading()
         self._rng = np.random.default_rng(settings.loop.seed)
-        self._noise: list[float] = []
-        self._noise_i = 0
+        self._noise = np.zeros(0)
+        self._noise_left = 0
         self.reset(seed=settings.loop.seed)
 
     def reset(self, *, seed: int | None = None) -> Reading:
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        self._noise = []
-        self._noise_i = 0
-        self.tissue.reset()
+        self._noise = np.zeros(0)
+        self._noise_left = 0
+        self.ss[:] = 0.0
+        tissue.reset_state(self.tp, self.ts)
+        self.ds[:] = device.new_state(self.settings.operator.start_pos_m)
+        self.out[:] = 0.0
+        self.out[device.O_LAYER] = tissue.LAYER_AIR
         self.operator.reset()
-        self.x_m = self.settings.operator.start_pos_m
-        self.v_mps = 0.0
-        self._enc_prev_m = self._quantise(self.x_m)
-        self._vel_filt_mps = 0.0
+        self._reserve(1)
+        sensors.measure(self.sp, self.ss, self._noise, self.ds[_X_C], self.out, 0.0, self.meas)
         r = self.reading
         r.seq = 0
         r.t_s = 0.0
-        self._fill(r, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self._fill(r)
         return r
 
     def close(self) -> None:
         pass
 
-    def _quantise(self, x_m: float) -> float:
-        q = self.device.encoder_resolution_m
-        return math.floor(x_m / q + 0.5) * q
+    def set_operator_velocity(self, vel_mps: float) -> None:
+        """Manual policy: the intended hand velocity, live (m/s, clamped to +-10 mm/s)."""
+        set_v = getattr(self.operator, "set_velocity", None)
+        if set_v is None:
+            raise ValueError(f"operator policy {self.settings.operator.policy!r} is not manual")
+        set_v(vel_mps)
 
-    def _gauss(self) -> float:
-        if self._noise_i >= len(self._noise):
-            self._noise = self._rng.standard_normal(_NOISE_BLOCK).tolist()
-            self._noise_i = 0
-        g = self._noise[self._noise_i]
-        self._noise_i += 1
-        return g
+    @property
+    def tip_pos_m(self) -> float:
+        """Ground-truth tip position (m, carriage coordinates): encoder-free, for analysis."""
+        return float(self.ds[device.X_T])
+
+    def _reserve(self, samples: int) -> None:
+        """Make the noise stream hold `samples` samples' worth ahead of the read index, then claim them."""
+        need = self._k * samples
+        if self._noise_left < need:
+            rest = self._noise[int(self.ss[sensors.S_NOISE_I]):]
+            self._noise = np.concatenate((rest, sensors.noise_stream(self._rng, need - rest.shape[0])))
+            self.ss[sensors.S_NOISE_I] = 0.0
+            self._noise_left = self._noise.shape[0]
+        self._noise_left -= need
 
     def step(self, command: Command, dt_s: float) -> Reading:
-        dev = self.device
-        hand = self.hand
-        xi, vi = self.operator.update(dt_s)
-        fa = command.force_n
-        if not math.isfinite(fa):
-            fa = 0.0  # a non-finite command never reaches the motor
-        fa = min(max(fa, -dev.max_force_n), dev.max_force_n)
-
-        x, v = self.x_m, self.v_mps
-        depth = x - self.settings.tissue.surface_pos_m
-        ft, dft, fs, dfs = self.tissue.forces(depth, v)
-        fm = hand.stiffness_n_per_m * (xi - x) + hand.damping_n_s_per_m * (vi - v)
-        m_tot = hand.mass_kg + dev.carriage_mass_kg
-        b_lin = dev.carriage_damping_n_s_per_m + hand.damping_n_s_per_m + dft + dfs
-        k_lin = hand.stiffness_n_per_m
-        net = fm + fa - ft - fs - dev.carriage_damping_n_s_per_m * v
-        # Linearly-implicit Euler on velocity (damping and spring on the left-hand side).
-        a = (net - k_lin * v * dt_s) / (m_tot + (b_lin + k_lin * dt_s) * dt_s)
-        v_new = v + a * dt_s
-        self.x_m = x + v_new * dt_s
-        self.v_mps = v_new
-        fh = fm - hand.mass_kg * a  # force through the handle sensor
-
         r = self.reading
+        ds = self.ds
+        # What the hand feels: the handle force, and (proprioception) where the hand is and how fast it moves.
+        xi, vi = self.operator.update(dt_s, r.hand_force_n, ds.item(_X_H), ds.item(_V_H))
+        fa = command.force_n
+        if not (fa - fa == 0.0):
+            fa = 0.0  # a non-finite command never reaches the motor
+        if self._noise_left < self._k:
+            self._reserve(1)
+        else:
+            self._noise_left -= self._k
+        _plant_step(self.dp, ds, self.tp, self.ts, self.out, self.sp, self.ss, self._noise, self.meas,
+                    fa, xi, vi, dt_s)
         r.seq += 1
         r.t_s += dt_s
-        self._fill(r, ft, fs, fh, fa, dt_s, depth)
+        self._fill(r)
         return r
 
-    def _fill(self, r: Reading, ft: float, fs: float, fh: float, fa: float, dt_s: float, depth: float) -> None:
-        dev = self.device
-        g = self._gauss
-        tip = ft + dev.tip_noise_n * g()
-        shaft = fs + dev.shaft_noise_n * g()
-        hand = fh + dev.hand_noise_n * g()
-        act = fa + dev.actuator_noise_n * g()
-        fs_t, fs_o = dev.tip_full_scale_n, dev.other_full_scale_n
-        r.tip_force_n = min(max(tip, -fs_t), fs_t)
-        r.shaft_force_n = min(max(shaft, -fs_o), fs_o)
-        r.hand_force_n = min(max(hand, -fs_o), fs_o)
-        r.actuator_force_n = min(max(act, -fs_o), fs_o)
-        enc = self._quantise(self.x_m)
-        if dt_s > 0.0:
-            raw_v = (enc - self._enc_prev_m) / dt_s
-            # 1st-order low-pass at 10 Hz: at 2 mm/s the 10 um quantum arrives every 5 ms,
-            # so raw differences are 50 mm/s spikes; 10 Hz keeps the ripple below ~0.3 mm/s.
-            alpha = dt_s / (dt_s + 1.0 / (2.0 * math.pi * 10.0))
-            self._vel_filt_mps += alpha * (raw_v - self._vel_filt_mps)
-        self._enc_prev_m = enc
-        r.pos_m = enc
-        r.vel_mps = self._vel_filt_mps
-        r.tip_depth_m = enc - self.settings.tissue.surface_pos_m
-        r.applied_force_n = fa
-        r.true_tip_force_n = ft
-        r.true_friction_n = fs
-        r.true_layer = self.tissue.layer_at(depth)
-        r.true_membrane_state = self.tissue.membrane_state()
+    def run(self, n: int, force_cmd_n: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """n steps at a constant actuator command in one compiled loop (the full plant, sensors included).
+
+        The same readings as n calls of `step(Command(force_cmd_n), dt_s)` for the same seed,
+        for operator policies that ignore what they feel (batch.operator_path). Returns
+        (meas trace n x sensors.N_MEAS, out trace n x device.N_OUT); the Reading holds the last step.
+        """
+        path_pos, path_vel = batch.operator_path(self.operator, n, dt_s)
+        fa = force_cmd_n if force_cmd_n - force_cmd_n == 0.0 else 0.0
+        self._reserve(n)
+        meas_trace, out_trace = np.empty((n, sensors.N_MEAS)), np.empty((n, device.N_OUT))
+        batch.run_steps(self.dp, self.ds, self.tp, self.ts, self.out, self.sp, self.ss, self._noise, self.meas,
+                        fa, path_pos, path_vel, dt_s, meas_trace, out_trace)
+        r = self.reading
+        r.seq += n
+        r.t_s += n * dt_s
+        self._fill(r)
+        return meas_trace, out_trace
+
+    def _fill(self, r: Reading) -> None:
+        tip, shaft, total, hand, act, pos, vel, depth = self.meas.tolist()
+        _, _, _, _, true_tip, true_fr, applied, layer, memb, npunct, _ = self.out.tolist()
+        r.tip_force_n = tip
+        r.shaft_force_n = shaft
+        r.total_force_n = total
+        r.hand_force_n = hand
+        r.actuator_force_n = act
+        r.pos_m = pos
+        r.vel_mps = vel
+        r.tip_depth_m = depth
+        r.applied_force_n = applied
+        r.true_tip_force_n = true_tip
+        r.true_friction_n = true_fr
+        r.true_layer = int(layer)
+        r.true_membrane_state = int(memb)
+        r.true_punctures = int(npunct)
+
+
+TRACE_FIELDS = ("t_s", "pos_m", "tip_depth_m", "tip_force_n", "shaft_force_n", "total_force_n", "hand_force_n",
+                "actuator_force_n", "true_tip_force_n", "true_friction_n", "true_layer", "true_membrane_state",
+                "true_punctures")
+
+
+def run_open_loop(settings: Settings, seconds: float, force_n: float = 0.0) -> dict[str, np.ndarray]:
+    """Run the simulated plant alone (no controller: constant actuator command) for `seconds`.
+
+    For offline analysis of a preset, e.g. `run_open_loop(Settings.build(env={}, preset="pork-ribs"), 14.0)`
+    (stage mode ignores the command). Returns TRACE_FIELDS as arrays, one entry per step.
+    """
+    plant = SimPlant(settings)
+    dt = settings.loop.dt_s
+    n = int(round(seconds / dt))
+    cmd = Command(force_n)
+    cols = {k: np.empty(n) for k in TRACE_FIELDS}
+    rows = [cols[k] for k in TRACE_FIELDS]
+    for i in range(n):
+        r = plant.step(cmd, dt)
+        for col, key in zip(rows, TRACE_FIELDS):
+            col[i] = getattr(r, key)
+    return cols

@@ -1,101 +1,298 @@
-"""Needle-tissue force law along the insertion axis: tip force, shaft friction, membranes.
+"""Needle-tissue force law along the insertion axis: layer fronts, cutting, shaft friction, fibres.
 
-Pure code: no clock, no I/O. Forces are positive when they resist insertion (+x). Each
-force comes with its derivative with respect to needle velocity so the integrator can
-treat the stiff velocity terms implicitly (see plant/sim.py).
+Pure code over flat float64 arrays (`tp` parameters from `pack_tissue`, `ts` state from
+`new_state`) so the same functions run compiled by numba or as plain Python. No clock, no
+I/O; every function takes `dt_s`. Forces are positive when they resist insertion (+x).
+
+- Fronts (a layer's near face): indentation `u` ahead of the tip gives `k1*u + k2*u**2`
+  (phase I of seed 000: force grows faster than linearly while the surface deforms) until
+  the rupture force; fronts rupture in order. After a rupture the tip travels the layer's
+  `rupture_gap_m` through the tear before cutting resumes (the tip-force drop at puncture).
+- Cutting (seed 000 eq. 2, `f_tip = s*xdot`, plus a constant): `(f_c + s*v)*tanh(v/v_slip)`
+  at the cutting front while advancing, with its velocity derivative for the implicit step.
+- Shaft friction (seed 000 eq. 2, `f = mu*P*d*pi*x`): per layer, `friction_n_per_m` times the
+  outer-shaft length in contact with that (cut) layer. Each layer's friction is an
+  elasto-plastic element: while sticking the tissue deforms elastically with the shaft
+  (stiffness = sliding force / `presliding_m`) and relaxes (Maxwell, `friction_relax_s`);
+  it slips at the Karnopp/Stribeck limit `F_c*(1 + (r_s - 1)*exp(-|v|/v_str))`, so a stopped
+  needle keeps (and slowly loses) its friction, and breakaway exceeds sliding friction.
+- A torn membrane grips the outer needle (`shaft_grip_n`, seed 001 Fig. 7b) through its own
+  stiffer element that relaxes quickly when the needle stops.
+- Fibre bundles (seed 000 Fig. 5, phase II peaks): stretched by the passing needle and
+  dragged along the shaft, `k_f*(depth - pos)` until they rupture.
+- Phase III (seed 000 Fig. 6): after the tip exits the far side the friction limit falls
+  by `exit_fall_fraction` then recovers `exit_rise_fraction` (tissue relaxation).
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from backend.config import TissueConfig
+from backend.plant._jit import njit
 
 INTACT, TENTING, RUPTURED = 0, 1, 2
+LAYER_AIR, LAYER_BEYOND = -1, -2  # true_layer codes in front of / behind the block
+
+# Global tissue parameters (tp[...]).
+T_TIP_TO_SHAFT, T_VSLIP, T_STATIC, T_VSTRIB, T_ZPRE, T_ZGRIP = 0, 1, 2, 3, 4, 5
+T_EXF, T_EXF_S, T_EXR, T_EXR_S, T_NL, T_NF, T_THICK = 6, 7, 8, 9, 10, 11, 12
+T_LAYERS = 16
+# Layer table columns.
+L_START, L_END, L_K1, L_K2, L_RUP, L_GAP, L_FCUT, L_S = 0, 1, 2, 3, 4, 5, 6, 7
+L_FRIC, L_RELAX, L_GRIP, L_GRIP_RELAX, L_MEMB = 8, 9, 10, 11, 12
+LW = 13
+FW = 3  # fibre table: position, stiffness, rupture force
+F_POS, F_K, F_RUP = 0, 1, 2
+
+# State (ts[...]).
+S_FRONT, S_TENT, S_CUT, S_GAP_END, S_EXIT_T, S_NPUNCT, S_NFIB = 0, 1, 2, 3, 4, 5, 6
+S_ELEM = 8  # then per layer: bulk friction (N), grip friction (N); then per fibre: state
 
 
-class LayeredTissue:
-    """Homogeneous parenchyma with thin membranes (seed 001 brain phantom, simplified).
+def pack_tissue(cfg: TissueConfig, tip_to_shaft_m: float) -> np.ndarray:
+    """Flatten a validated TissueConfig (and the needle's tip-to-shaft distance, m) into `tp`."""
+    layers = cfg.stack()
+    fibres: list[tuple[float, float, float]] = []
+    top = 0.0
+    rows = []
+    for lay in layers:
+        start, end = top, top + lay.thickness_m
+        rows.append((start, end, lay.front_stiffness_n_per_m, lay.front_stiffening_n_per_m2, lay.rupture_force_n,
+                     lay.rupture_gap_m, lay.cutting_force_n, lay.cutting_damping_n_s_per_m, lay.friction_n_per_m,
+                     lay.friction_relax_s, lay.shaft_grip_n, lay.grip_relax_s, 1.0 if lay.membrane else 0.0))
+        if lay.fibre_spacing_m > 0.0:
+            pos = start + 0.5 * lay.fibre_spacing_m
+            while pos < end:
+                fibres.append((pos, lay.fibre_stiffness_n_per_m, lay.fibre_rupture_force_n))
+                pos += lay.fibre_spacing_m
+        top = end
+    tp = np.zeros(T_LAYERS + LW * len(rows) + FW * len(fibres))
+    tp[T_TIP_TO_SHAFT] = tip_to_shaft_m
+    tp[T_VSLIP] = cfg.cutting_slip_vel_mps
+    tp[T_STATIC] = cfg.static_friction_ratio
+    tp[T_VSTRIB] = cfg.stribeck_vel_mps
+    tp[T_ZPRE] = cfg.presliding_m
+    tp[T_ZGRIP] = cfg.grip_presliding_m
+    tp[T_EXF], tp[T_EXF_S] = cfg.exit_fall_fraction, cfg.exit_fall_s
+    tp[T_EXR], tp[T_EXR_S] = cfg.exit_rise_fraction, cfg.exit_rise_s
+    tp[T_NL], tp[T_NF], tp[T_THICK] = len(rows), len(fibres), top
+    if rows:
+        tp[T_LAYERS:T_LAYERS + LW * len(rows)] = np.asarray(rows, dtype=np.float64).ravel()
+    if fibres:
+        tp[T_LAYERS + LW * len(rows):] = np.asarray(fibres, dtype=np.float64).ravel()
+    return tp
 
-    Tip force while advancing at the cutting front (seed 000 eq. 2, plus a constant):
-    `(f_cut + s*v) * g(v)` with `g = tanh(v / v_slip)` clipped at 0, so a stopped needle
-    relaxes to zero tip force. A membrane tents elastically (`k * (depth - D)`) until the
-    rupture force, then tears; the torn membrane grips the outer needle (`shaft_grip_n`).
-    Shaft friction (seed 000 eq. 2, `f = mu P d pi x` written as friction per contact
-    length): `c * L * tanh(v / v_slip)`, with L the outer shaft length inside tissue.
+
+def new_state(tp: np.ndarray) -> np.ndarray:
+    ts = np.zeros(S_ELEM + 2 * int(tp[T_NL]) + int(tp[T_NF]))
+    reset_state(tp, ts)
+    return ts
+
+
+@njit
+def reset_state(tp, ts):
+    """An intact phantom: no front ruptured, nothing cut, no friction held."""
+    ts[:] = 0.0
+    ts[S_CUT] = -1.0
+    ts[S_EXIT_T] = -1.0
+
+
+@njit
+def _lay(tp, j, col):
+    return tp[T_LAYERS + LW * j + col]
+
+
+@njit
+def layer_at(tp, depth_m):
+    """Index of the layer holding `depth_m` (undeformed coordinates); -1 in air, -2 behind the block."""
+    if depth_m <= 0.0:
+        return LAYER_AIR
+    nl = int(tp[T_NL])
+    for j in range(nl):
+        if depth_m < _lay(tp, j, L_END):
+            return j
+    return LAYER_BEYOND
+
+
+@njit
+def tip_force(tp, ts, depth_m, vel_mps):
+    """Tissue force on the inner needle tip: (elastic front force N, cutting force N, d cutting/d v N s/m).
+
+    depth_m: tip below the undeformed surface (negative in air); vel_mps: tip velocity. Pure read.
     """
+    if depth_m <= 0.0:
+        return 0.0, 0.0, 0.0
+    nl = int(tp[T_NL])
+    k = int(ts[S_FRONT])
+    f_el = 0.0
+    if k < nl:
+        u = depth_m - _lay(tp, k, L_START)
+        if u > 0.0 and _lay(tp, k, L_RUP) > 0.0:
+            f_el = (_lay(tp, k, L_K1) + _lay(tp, k, L_K2) * u) * u
+    if k == 0 or vel_mps <= 0.0 or depth_m >= tp[T_THICK]:
+        return f_el, 0.0, 0.0
+    if f_el > 0.0:  # tenting an inner front: the tissue around the tip still resists cutting
+        cut, dcut = _cutting(tp, k - 1, vel_mps)
+        return f_el, cut, dcut
+    if depth_m < ts[S_CUT] - 1e-6 or depth_m < ts[S_GAP_END]:
+        return f_el, 0.0, 0.0  # inside the cut channel or crossing the tear: nothing to cut
+    j = layer_at(tp, depth_m)
+    if j < 0 or j >= k:
+        j = k - 1
+    cut, dcut = _cutting(tp, j, vel_mps)
+    return f_el, cut, dcut
 
-    __slots__ = ("cfg", "state", "cut_depth_m", "_mem")
 
-    def __init__(self, cfg: TissueConfig) -> None:
-        self.cfg = cfg
-        self._mem = tuple(sorted(cfg.membranes, key=lambda m: m.depth_m))
-        self.state = [INTACT] * len(self._mem)
-        self.cut_depth_m = 0.0
+@njit
+def _cutting(tp, j, vel_mps):
+    """Layer j's cutting force `(f_c + s*v)*tanh(v/v_slip)` (N) and its derivative in v (N s/m)."""
+    vs = tp[T_VSLIP]
+    th = math.tanh(vel_mps / vs)
+    s = _lay(tp, j, L_S)
+    base = _lay(tp, j, L_FCUT) + s * vel_mps
+    return base * th, s * th + base * (1.0 - th * th) / vs
 
-    def reset(self) -> None:
-        self.state = [INTACT] * len(self._mem)
-        self.cut_depth_m = 0.0
 
-    def layer_at(self, depth_m: float) -> int:
-        """-1 in air, 0 parenchyma, 1 + i inside membrane i, -2 beyond the block."""
-        if depth_m <= 0.0:
-            return -1
-        if depth_m > self.cfg.thickness_m:
-            return -2
-        for i, m in enumerate(self._mem):
-            if m.depth_m <= depth_m < m.depth_m + m.thickness_m:
-                return 1 + i
-        return 0
+@njit
+def _exit_factor(tp, ts):
+    t = ts[S_EXIT_T]
+    if t < 0.0:
+        return 1.0
+    return (1.0 - tp[T_EXF] * (1.0 - math.exp(-t / tp[T_EXF_S]))
+            + tp[T_EXR] * (1.0 - math.exp(-t / tp[T_EXR_S])))
 
-    def forces(self, depth_m: float, vel_mps: float) -> tuple[float, float, float, float]:
-        """Return (tip_force_n, d tip/d v, friction_n, d friction/d v) and advance tear state.
 
-        depth_m: tip depth below the surface (negative in air); vel_mps: needle velocity.
-        """
-        cfg = self.cfg
-        vs = cfg.friction_slip_vel_mps
-        if depth_m <= 0.0:
-            if any(self.state):  # needle withdrawn: next insertion meets an intact phantom
-                self.reset()
-            return 0.0, 0.0, 0.0, 0.0
-        th = math.tanh(vel_mps / vs)
-        dth = (1.0 - th * th) / vs
+@njit
+def _element(tp, ts, e, depth_m, shaft_m, exit_f, strib):
+    """(sliding limit N, sticking stiffness N/m, relaxation time s) of friction element e."""
+    j = e // 2
+    if j >= int(ts[S_FRONT]):
+        return 0.0, 0.0, 1.0
+    start = _lay(tp, j, L_START)
+    if e % 2 == 0:
+        contact = min(shaft_m, _lay(tp, j, L_END)) - start
+        if contact <= 0.0:
+            return 0.0, 0.0, 1.0
+        fc = _lay(tp, j, L_FRIC) * contact * exit_f
+        return fc * strib, fc / tp[T_ZPRE], _lay(tp, j, L_RELAX)
+    grip = _lay(tp, j, L_GRIP)
+    if grip <= 0.0 or depth_m <= start:
+        return 0.0, 0.0, 1.0
+    return grip * strib, grip / tp[T_ZGRIP], _lay(tp, j, L_GRIP_RELAX)
 
-        tip = 0.0
-        dtip = 0.0
-        grip = 0.0
-        tenting = False
-        for i, m in enumerate(self._mem):
-            st = self.state[i]
-            if st == RUPTURED:
-                grip += m.shaft_grip_n
-                continue
-            pen = depth_m - m.depth_m
-            if pen > 0.0:
-                f = m.stiffness_n_per_m * pen
-                if f >= m.rupture_force_n:
-                    self.state[i] = RUPTURED
-                    grip += m.shaft_grip_n
-                else:
-                    self.state[i] = TENTING
-                    tip += f
-                    tenting = True
-            elif st == TENTING:
-                self.state[i] = INTACT
-        if depth_m > self.cut_depth_m and not tenting:
-            self.cut_depth_m = depth_m
-        at_front = depth_m >= self.cut_depth_m - 1e-6 and not tenting
-        if at_front and vel_mps > 0.0:
-            s = cfg.cutting_damping_n_s_per_m
-            base = cfg.cutting_force_n + s * vel_mps
-            tip += base * th
-            dtip += s * th + base * dth
 
-        contact_m = min(max(depth_m - cfg.tip_to_shaft_m, 0.0), cfg.thickness_m)
-        c = cfg.friction_n_per_m * contact_m + grip
-        return tip, dtip, c * th, c * dth
+@njit
+def fibre_force(tp, ts, depth_m):
+    """Pull of the intact fibre bundles the tip has passed (N, resists insertion)."""
+    nl, nf = int(tp[T_NL]), int(tp[T_NF])
+    base = T_LAYERS + LW * nl
+    f = 0.0
+    for i in range(nf):
+        if ts[S_ELEM + 2 * nl + i] == 0.0:
+            stretch = depth_m - tp[base + FW * i + F_POS]
+            if stretch > 0.0:
+                f += tp[base + FW * i + F_K] * stretch
+    return f
 
-    def membrane_state(self) -> int:
-        """Largest state over membranes: 0 intact, 1 tenting, 2 ruptured."""
-        return max(self.state) if self.state else 0
+
+@njit
+def friction_step(tp, ts, depth_m, momentum, inertia, dt_s):
+    """Advance the shaft friction elements and return (new shaft velocity m/s, friction N).
+
+    The outer shaft obeys `inertia*v' = momentum - dt*F_friction(v')` where `momentum` and
+    `inertia` carry its mass, sensor spring and damping (plant/device.py). Sticking
+    elements are implicit in v' (their stiffness appears as dt^2*k on the left-hand side);
+    elements whose trial force exceeds the slip limit slide at the limit (Karnopp).
+    """
+    nl = int(tp[T_NL])
+    shaft_m = depth_m - tp[T_TIP_TO_SHAFT]
+    exit_f = _exit_factor(tp, ts)
+    f_fib = fibre_force(tp, ts, depth_m)
+    ne = 2 * nl
+    # Pass 1: every element sticks.
+    v_guess = 0.0
+    for it in range(3):
+        strib = 1.0 + (tp[T_STATIC] - 1.0) * math.exp(-abs(v_guess) / tp[T_VSTRIB])
+        rhs = momentum - dt_s * f_fib
+        lhs = inertia
+        for e in range(ne):
+            lim, kg, tau = _element(tp, ts, e, depth_m, shaft_m, exit_f, strib)
+            f0 = ts[S_ELEM + e] * math.exp(-dt_s / tau)
+            if it > 0 and abs(f0 + kg * dt_s * v_guess) > lim:
+                rhs -= dt_s * math.copysign(lim, f0 + kg * dt_s * v_guess)  # slipping at the limit
+            else:
+                rhs -= dt_s * f0
+                lhs += dt_s * dt_s * kg
+        v_new = rhs / lhs
+        if it > 0 and abs(v_new - v_guess) <= 1e-12:
+            break
+        v_guess = v_new
+    strib = 1.0 + (tp[T_STATIC] - 1.0) * math.exp(-abs(v_new) / tp[T_VSTRIB])
+    total = f_fib
+    for e in range(ne):
+        lim, kg, tau = _element(tp, ts, e, depth_m, shaft_m, exit_f, strib)
+        f = ts[S_ELEM + e] * math.exp(-dt_s / tau) + kg * dt_s * v_new
+        if f > lim:
+            f = lim
+        elif f < -lim:
+            f = -lim
+        ts[S_ELEM + e] = f
+        total += f
+    return v_new, total
+
+
+@njit
+def update_state(tp, ts, depth_m, dt_s):
+    """After the bodies moved: rupture fronts and fibres, advance the cutting front and the exit clock."""
+    nl, nf = int(tp[T_NL]), int(tp[T_NF])
+    k = int(ts[S_FRONT])
+    if depth_m < 0.0 and (k > 0 or ts[S_TENT] > 0.0) and depth_m - tp[T_TIP_TO_SHAFT] < 0.0:
+        reset_state(tp, ts)  # withdrawn: the next insertion meets an intact phantom
+        return
+    tent = 0.0
+    while k < nl:
+        u = depth_m - _lay(tp, k, L_START)
+        if u <= 0.0:
+            break
+        rup = _lay(tp, k, L_RUP)
+        if rup > 0.0:
+            if (_lay(tp, k, L_K1) + _lay(tp, k, L_K2) * u) * u < rup:
+                tent = 1.0
+                break
+            ts[S_NPUNCT] += 1.0
+            ts[S_GAP_END] = depth_m + _lay(tp, k, L_GAP)
+            ts[S_CUT] = depth_m
+        k += 1
+    ts[S_FRONT] = k
+    ts[S_TENT] = tent
+    if tent == 0.0 and k > 0 and depth_m > ts[S_CUT]:
+        ts[S_CUT] = depth_m
+    if ts[S_EXIT_T] >= 0.0:
+        ts[S_EXIT_T] += dt_s
+    elif k >= nl and depth_m >= tp[T_THICK]:
+        ts[S_EXIT_T] = 0.0
+    base = T_LAYERS + LW * nl
+    for i in range(nf):
+        if ts[S_ELEM + 2 * nl + i] == 0.0:
+            stretch = depth_m - tp[base + FW * i + F_POS]
+            if stretch > 0.0 and tp[base + FW * i + F_K] * stretch >= tp[base + FW * i + F_RUP]:
+                ts[S_ELEM + 2 * nl + i] = 1.0
+                ts[S_NFIB] += 1.0
+
+
+@njit
+def membrane_state(tp, ts):
+    """Largest state over membrane layers: 0 intact/not reached, 1 tenting, 2 ruptured."""
+    nl = int(tp[T_NL])
+    k = int(ts[S_FRONT])
+    best = 0
+    for j in range(nl):
+        if _lay(tp, j, L_MEMB) > 0.0:
+            if j < k:
+                return RUPTURED
+            if j == k and ts[S_TENT] > 0.0:
+                best = TENTING
+    return best

@@ -1,4 +1,4 @@
-"""One step of the pipeline: plant -> safety -> controller -> phase tracker -> ring.
+"""One step of the pipeline: plant -> safety -> controller -> phase tracker/detectors -> friction estimator -> ring.
 
 Used by the live loop (which passes the measured lag) and by offline runs (lag 0). The
 kernel owns the only Command object; commands from outside are applied between samples
@@ -7,25 +7,32 @@ through `apply`. No clock, no I/O besides writing the telemetry rings.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 from backend.config import Settings
 from backend.control.admittance import AdmittanceController
 from backend.control.safety import SafetySupervisor, SafetyTransitionError
-from backend.estimation.phases import PhaseTracker
+from backend.control.stability import StabilityError, make_guard, max_stable_alpha
+from backend.estimation.detectors import InsertionDetector
+from backend.estimation.friction import EstimatorConfig, FrictionEstimator
 from backend.plant.base import Plant
 from backend.runtime.ring import Ring
 from backend.types import ALARM_PRIORITY, AlarmCode, Command, EventKind, FeedbackMode, RejectReason, SafetyState
 
 # Command kinds sent through the loop's queue as (kind, cmd_id, value_a, value_b).
 CMD_PRESS = "press"
-CMD_CONTROL = "control"  # value_a = FeedbackMode, value_b = alpha
+CMD_CONTROL = "control"  # value_a = FeedbackMode, value_b = alpha, then optional GAIN_FIELDS values (NaN = unchanged)
+GAIN_FIELDS = ("k_if_m_per_n_s", "k_pf_m_per_n", "k_a_n_per_m")  # ControllerConfig fields, in this order
+MODE_VALUES = frozenset(int(m) for m in FeedbackMode)
 CMD_ESTOP = "estop"
 CMD_ACK = "ack"
+CMD_ALARM = "alarm"  # value_a = AlarmCode raised outside the loop (recorder faults) -> safe state
 
 
 class Kernel:
-    def __init__(self, settings: Settings, plant: Plant, samples: Ring, events: Ring) -> None:
+    def __init__(self, settings: Settings, plant: Plant, samples: Ring, events: Ring,
+                 estimator: EstimatorConfig | None = None) -> None:
         self.settings = settings
         self.dt_s = settings.loop.dt_s
         self.plant = plant
@@ -33,13 +40,18 @@ class Kernel:
         self.events = events
         self.safety = SafetySupervisor(settings.safety, settings.device, self.dt_s)
         self.ctrl = AdmittanceController(settings.controller, settings.safety)
-        self.phases = PhaseTracker()
+        self.guard = make_guard(settings)
+        self.ctrl_cfg = settings.controller  # the gains in use (changed by CMD_CONTROL), for the guard
+        self.detector = InsertionDetector()
+        self.estimator = FrictionEstimator(estimator or EstimatorConfig(), self.dt_s)
         self.cmd = Command(0.0)
         self.n = samples.head  # samples written so far (continue a ring after restart)
         self.event_seq = events.head
         self.reading = plant.reset(seed=settings.loop.seed)
         self.ctrl.reset(self.reading.pos_m)
-        self.phase = self.phases.phase
+        # A conventional needle's base sensor reads the total force; a coaxial one gives tip + shaft.
+        self._has_total = hasattr(self.reading, "total_force_n")
+        self.phase = self.detector.phase
         self.presses = 0
 
     def emit(self, kind: int, code: int = 0, value: float = 0.0, cmd_id: int = 0) -> None:
@@ -63,30 +75,60 @@ class Kernel:
             if math.isfinite(r.pos_m):
                 ctrl.reset(r.pos_m)  # restart from where the needle is once acknowledged
         self.cmd.force_n = safety.limit(f, r)
-        ph = self.phases.update(r.tip_force_n, r.shaft_force_n, dt)
+        if safety.limit_alarm:  # medium-priority warning: a stroke/velocity limit acted on the command
+            self.emit(EventKind.ALARM, safety.limit_alarm, ALARM_PRIORITY[safety.limit_alarm])
+        det = self.detector
+        ev = det.update(r.tip_force_n, r.shaft_force_n, r.vel_mps, dt)
+        ph = det.phase
+        est = self.estimator
+        est_f = est.step(r.total_force_n if self._has_total else r.tip_force_n + r.shaft_force_n,
+                         r.tip_depth_m, ph)
         self.n += 1
-        if ph != self.phase:
+        if det.changed:
             self.phase = ph
             self.emit(EventKind.PHASE, ph)
+            if ev:
+                self.emit(ev, ph, det.confidence)
         self.samples.write((
             self.n, r.t_s, r.pos_m, r.vel_mps, r.tip_depth_m, r.tip_force_n, r.shaft_force_n,
             r.hand_force_n, r.actuator_force_n, self.cmd.force_n, ctrl.x_d_m, ph, safety.state,
             ctrl.mode, ctrl.alpha, r.true_tip_force_n, r.true_friction_n, r.true_layer,
-            r.true_membrane_state,
+            r.true_membrane_state, est_f, est.tip_force_n, est.disturbance_n, est.param_n_per_m2,
+            est_f - r.shaft_force_n, r.total_force_n,
         ))
 
-    def apply(self, kind: str, cmd_id: int, value_a: float = 0.0, value_b: float = 0.0) -> None:
+    def apply(self, kind: str, cmd_id: int, value_a: float = 0.0, value_b: float = 0.0, *more: float) -> None:
         """Apply one command between samples; every command answers with an event carrying cmd_id."""
         if kind == CMD_PRESS:
             self.presses += 1
             self.emit(EventKind.PRESS, 0, float(self.presses), cmd_id)
         elif kind == CMD_CONTROL:
             alpha = float(value_b)
-            if not (math.isfinite(alpha) and 1.0 <= alpha <= 40.0) or int(value_a) not in (0, 1):
+            if not (math.isfinite(alpha) and 1.0 <= alpha <= 40.0) or int(value_a) not in MODE_VALUES:
                 self.emit(EventKind.REJECTED, RejectReason.INVALID_VALUE, 0.0, cmd_id)
                 return
+            gains = {}
+            for f, v in zip(GAIN_FIELDS, more):
+                v = float(v)
+                if v != v:
+                    continue  # NaN: keep this gain
+                if not (math.isfinite(v) and (v >= 0.0 if f == "k_pf_m_per_n" else v > 0.0)):
+                    self.emit(EventKind.REJECTED, RejectReason.INVALID_VALUE, 0.0, cmd_id)
+                    return
+                gains[f] = v
+            cfg = dataclasses.replace(self.ctrl_cfg, **gains) if gains else self.ctrl_cfg
             r = self.reading
             mode = FeedbackMode(int(value_a))
+            try:  # the API checks first (422); this keeps the loop safe against any other sender
+                self.guard.check(cfg, mode, alpha)
+            except StabilityError:
+                limit = max_stable_alpha(self.guard.model, cfg, mode)
+                self.emit(EventKind.REJECTED, RejectReason.UNSTABLE, limit or 0.0, cmd_id)
+                return
+            if gains:  # bumpless: x_d and F_a kept across the gain change
+                self.ctrl.set_gains(cfg.k_if_m_per_n_s, cfg.k_pf_m_per_n, cfg.k_a_n_per_m,
+                                    r.hand_force_n, r.tip_force_n, r.shaft_force_n, r.pos_m)
+                self.ctrl_cfg = cfg
             self.ctrl.set_params(mode, alpha, r.hand_force_n, r.tip_force_n, r.shaft_force_n)
             self.emit(EventKind.CONTROL, mode, alpha, cmd_id)
         elif kind == CMD_ESTOP:
@@ -104,5 +146,14 @@ class Kernel:
                 return
             self.ctrl.reset(self.reading.pos_m)
             self.emit(EventKind.ALARM_ACK, 0, 0.0, cmd_id)
+        elif kind == CMD_ALARM:
+            try:
+                code = AlarmCode(int(value_a))
+            except (ValueError, OverflowError):
+                self.emit(EventKind.REJECTED, RejectReason.INVALID_VALUE, 0.0, cmd_id)
+                return
+            # Latched like any alarm; the event answers the command even if one is already latched.
+            self.safety.trip(code)
+            self.emit(EventKind.ALARM, code, ALARM_PRIORITY.get(code, 3), cmd_id)
         else:
             self.emit(EventKind.REJECTED, RejectReason.UNKNOWN_COMMAND, 0.0, cmd_id)

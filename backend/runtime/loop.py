@@ -17,14 +17,21 @@ import sys
 
 import numpy as np
 
-from backend.clock import MonotonicClock
+from backend.clock import MonotonicClock, wall_time_s
 from backend.config import Settings
 from backend.plant import make_plant
+from backend.plant.replay import ReplayEnd, ReplayPlant
 from backend.runtime.kernel import Kernel
+from backend.runtime.pacing import Pacer, PacingError
 from backend.runtime.ring import Stat, Telemetry
-from backend.types import EventKind, LoopStats
+from backend.types import EventKind, LoopStats, RejectReason, ReplayStatus
 
 CMD_STOP = "stop"
+# Replay runs only: value_a = speed (NaN = unchanged), value_b = 1 pause / 0 resume (NaN = unchanged).
+# Answered by a REPLAY event (code = ReplayStatus, value = speed); REJECTED for a bad speed.
+CMD_REPLAY = "replay"
+# A replay is a display: it never owes more than this much wall time of steps (backend/runtime/pacing.py).
+REPLAY_MAX_BACKLOG_S = 0.05
 
 
 class LoopStartError(RuntimeError):
@@ -95,6 +102,10 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
     overruns = 0
     lag_max = 0.0
     overrun_lag = settings.safety.overrun_lag_s
+    # A replay feeds the kernel lag 0 (the recording's own timing is what it was, as offline
+    # replay does); its pacing lag still reaches the statistics.
+    replay = isinstance(plant, ReplayPlant)
+    ended = False
     parent = os.getppid()
     # Warm up before the clock starts: touch every ring page (no page faults mid-loop; no reader
     # looks before `ready`) and the statistics code path.
@@ -107,8 +118,10 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
     gc.disable()
 
     t0 = clock.now_s()
+    pacer = Pacer(dt, t0, max_backlog_s=REPLAY_MAX_BACKLOG_S if replay else None)
     stats[Stat.PID] = os.getpid()
     stats[Stat.STARTED_WALL_S] = t0
+    stats[Stat.EPOCH_WALL_S] = wall_time_s() - (clock.now_s() - t0)
     stats[Stat.RUNNING] = 1.0
     kernel.emit(EventKind.LOOP_STARTED)
     _publish_stats(stats, t0, kernel, 0, lags, costs, 0, 0, 0.0)
@@ -127,13 +140,24 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
                     break
                 if cmd[0] == CMD_STOP:
                     return
+                if cmd[0] == CMD_REPLAY and replay:
+                    _apply_replay(kernel, pacer, cmd, now_fn(), steps, ended)
+                    continue
                 kernel.apply(*cmd)
             now = now_fn()
-            due = int((now - t0) / dt)
+            due = pacer.due(now, steps)
             while steps < due:
                 ta = now_fn()
-                lag = ta - t0 - (steps + 1) * dt
-                kernel.step(lag)
+                lag = pacer.lag_s(steps + 1, ta)
+                try:
+                    kernel.step(0.0 if replay else lag)
+                except ReplayEnd:
+                    # Hold the last sample (the ring's newest row) and say so; nothing more is due.
+                    ended = True
+                    pacer.pause(ta, steps)
+                    kernel.emit(EventKind.REPLAY, ReplayStatus.ENDED, pacer.speed)
+                    due = steps
+                    break
                 tb = now_fn()
                 steps += 1
                 lags[wi] = lag
@@ -154,12 +178,30 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
                 if os.getppid() != parent:
                     return  # parent died: never leave an orphan driving the plant
                 next_parent_check = now + 0.2
-            rest = t0 + (steps + 1) * dt - now_fn()
+            rest = pacer.wait_s(steps, now_fn())
             clock.sleep_s(min(max(rest, 0.0002), cfg.wake_period_s))
     finally:
         stats[Stat.RUNNING] = 0.0
         plant.close()
         tele.close()
+
+
+def _apply_replay(kernel: Kernel, pacer: Pacer, cmd: tuple, now_s: float, steps: int, ended: bool) -> None:
+    """Speed and pause of a replay (CMD_REPLAY), answered by a REPLAY event with the resulting status."""
+    _, cmd_id, speed, pause = cmd
+    try:
+        if speed == speed:  # not NaN
+            pacer.set_speed(speed, now_s)
+    except PacingError:
+        kernel.emit(EventKind.REJECTED, RejectReason.INVALID_VALUE, pacer.speed, cmd_id)
+        return
+    if pause == pause and not ended:
+        if pause:
+            pacer.pause(now_s, steps)
+        else:
+            pacer.resume(now_s)
+    status = ReplayStatus.ENDED if ended else ReplayStatus.PAUSED if pacer.paused else ReplayStatus.PLAYING
+    kernel.emit(EventKind.REPLAY, status, pacer.speed, cmd_id)
 
 
 class LoopProcess:
@@ -186,8 +228,8 @@ class LoopProcess:
             self.stop()
             raise LoopStartError(f"loop process did not start within {timeout_s:.0f} s")
 
-    def send(self, kind: str, cmd_id: int, value_a: float = 0.0, value_b: float = 0.0) -> None:
-        self._commands.put((kind, cmd_id, value_a, value_b))
+    def send(self, kind: str, cmd_id: int, value_a: float = 0.0, value_b: float = 0.0, *more: float) -> None:
+        self._commands.put((kind, cmd_id, value_a, value_b, *more))
 
     @property
     def alive(self) -> bool:
@@ -212,6 +254,8 @@ class LoopProcess:
             step_us_median=float(s[Stat.STEP_US_MEDIAN]),
             step_us_p99=float(s[Stat.STEP_US_P99]),
             heartbeat_age_s=max(0.0, self._clock.now_s() - float(s[Stat.HEARTBEAT_WALL_S])),
+            epoch_monotonic_s=float(s[Stat.STARTED_WALL_S]),
+            epoch_wall_s=float(s[Stat.EPOCH_WALL_S]),
         )
 
     def stop(self, timeout_s: float = 1.5) -> None:

@@ -35,6 +35,7 @@ class Stat(IntEnum):
     PID = 11
     STARTED_WALL_S = 12
     STEP_US_P99 = 13
+    EPOCH_WALL_S = 14  # Unix time of loop time 0 (STARTED_WALL_S is the same instant, monotonic)
 
 
 N_STATS = 32

@@ -193,3 +193,28 @@ def test_non_loopback_bind_requires_explicit_token(tmp_path):
                          capture_output=True, text=True, timeout=30)
     assert out.returncode == 2
     assert "NEEDLE_CONSOLE_TOKEN" in out.stderr
+
+
+def test_full_rate_range_matches_the_decimated_frames(running):
+    sup = running.headers("supervisor")
+    with _ws(running) as ws:
+        frame = None
+        while frame is None:
+            msg = json.loads(ws.recv(timeout=5.0))
+            if msg["type"] == "frame":
+                frame = msg
+    r = httpx.get(running.api_url + "/api/samples", headers=sup, timeout=5.0,
+                  params={"from_seq": frame["seq_first"], "to_seq": frame["seq_last"]})
+    assert r.status_code == 200, r.text
+    full = r.json()
+    assert full["seq"] == list(range(frame["seq_first"], frame["seq_last"] + 1))
+    for name, buckets in frame["channels"].items():
+        col = full["channels"][name]
+        assert min(col) == min(buckets["min"]) and max(col) == max(buckets["max"]), name
+    assert httpx.get(running.api_url + "/api/samples", headers=running.headers(), timeout=5.0,
+                     params={"from_seq": 1, "to_seq": 2}).status_code == 403
+    bad = httpx.get(running.api_url + "/api/samples", headers=sup, timeout=5.0,
+                    params={"from_seq": 10, "to_seq": 5})
+    assert bad.status_code == 422
+    gone = httpx.get(running.api_url + "/api/samples", headers=sup, timeout=5.0, params={"from_seq": 1, "to_seq": 2})
+    assert gone.status_code in (200, 404)  # 404 once the ring has wrapped (after ~13 s)

@@ -62,3 +62,159 @@ def test_mode_and_alpha_switch_is_bumpless(to_mode, to_alpha):
     after = c.update(fh, ft, fs, x, DT)
     # Only the integral step of one sample separates the two commands.
     assert abs(after - before) < 0.1
+
+
+# -- seed 001 closed forms (eq. 12, 14, 20, 21) on the quasi-static configuration ------------------
+# The derivation imposes x_a(t) and closes the loop through the force balance eq. (3),
+# F_h = -F_a + F_s + F_t. Each sample we solve eq. (3) for F_h with the live law
+# (`AdmittanceController.update`, the same function the kernel calls): update is affine in F_h
+# while no clamp acts, so two trial evaluations (state restored) give the line exactly. Every
+# step asserts `clamped` is False: the range chosen keeps the clamps inactive.
+
+K_A, K_IF, K_PF = 2000.0, 0.02, 1e-4
+TAU = (K_A * K_PF + 1.0) / (K_A * K_IF)  # time constant of eq. (12), (20), (21)
+X0 = 0.05
+
+
+def _quasi_static(mode: str, x_a, f_t, f_s, seconds: float) -> tuple[list[float], list[float]]:
+    c = AdmittanceController(ControllerConfig(mode=mode, alpha=1.0, k_if_m_per_n_s=K_IF, k_pf_m_per_n=K_PF,
+                                              k_a_n_per_m=K_A), SafetyConfig())
+    c.reset(X0)
+    ts, e_f = [], []
+    for i in range(1, int(round(seconds / DT)) + 1):
+        t = i * DT
+        x, ft, fs = x_a(t), f_t(t), f_s(t)
+        saved = c.x_int_m
+        h0 = ft if mode == "tip" else ft + fs  # trial points near the solution keep the clamps off
+        f0 = c.update(h0, ft, fs, x, DT)
+        c.x_int_m = saved
+        b = (c.update(h0 + 1e-3, ft, fs, x, DT) - f0) / 1e-3
+        c.x_int_m = saved
+        f_h = (fs + ft - f0 + b * h0) / (1.0 + b)  # eq. (3) with F_a = f0 + b*(F_h - h0)
+        f_a = c.update(f_h, ft, fs, x, DT)
+        assert not c.clamped
+        assert f_h == pytest.approx(-f_a + fs + ft, abs=1e-9)
+        ts.append(t)
+        e_f.append(f_h - (ft + fs if mode == "tip+shaft" else ft))
+    return ts, e_f
+
+
+def _within_2_percent(ts, got, ref_fn):
+    ref = [ref_fn(t) for t in ts]
+    scale = max(abs(r) for r in ref)
+    err = max(abs(g - r) for g, r in zip(got, ref))
+    assert err <= 0.02 * scale, f"max error {err:.3g} N vs 2 % of {scale:.3g} N"
+
+
+def test_tip_mode_ramp_follows_eq_12_and_reaches_eq_14():
+    v, mu = 0.002, 18.0
+    ts, e = _quasi_static("tip", lambda t: X0 + v * t, lambda t: 0.3, lambda t: mu * v * t, 0.5)
+    eq12 = lambda t: v * (mu + K_A) / (K_A * K_IF) * (1.0 - math.exp(-t / TAU))  # noqa: E731
+    _within_2_percent(ts, e, eq12)
+    eq14 = v * (mu + K_A) / (K_A * K_IF)
+    assert e[-1] == pytest.approx(eq14, rel=0.02)
+
+
+def test_tip_shaft_step_follows_eq_20():
+    step_m = 2e-4  # 0.2 mm: the integral's rate limit (10 mm/s) stays inactive
+    ts, e = _quasi_static("tip+shaft", lambda t: X0 + step_m, lambda t: 0.3, lambda t: 0.1, 0.3)
+    _within_2_percent(ts, e, lambda t: K_A * step_m / (K_A * K_PF + 1.0) * math.exp(-t / TAU))
+    assert abs(e[-1]) < 0.02 * K_A * step_m  # F_h -> F_e
+
+
+def test_tip_shaft_ramp_follows_eq_21():
+    v, mu = 0.002, 18.0
+    ts, e = _quasi_static("tip+shaft", lambda t: X0 + v * t, lambda t: 0.3, lambda t: mu * v * t, 0.5)
+    _within_2_percent(ts, e, lambda t: v / K_IF * (1.0 - math.exp(-t / TAU)))
+
+
+def test_transparent_is_tip_shaft_at_alpha_one():
+    c = _ctrl(alpha=9.0, mode="transparent")
+    assert c.alpha == 1.0
+    c.update(1.0, 0.1, 0.5, 0.05, DT)
+    assert c.e_f_n == pytest.approx(1.0 - 0.6)
+    c.set_params(FeedbackMode.TIP, 6.0, 1.0, 0.1, 0.5)
+    c.set_params(FeedbackMode.TRANSPARENT, 6.0, 1.0, 0.1, 0.5)
+    assert c.alpha == 1.0
+
+
+def test_stage_mode_ramps_x_d_at_3_mm_per_s_for_its_travel():
+    c = _ctrl(mode="tip")
+    c.set_params(FeedbackMode.STAGE, 6.0, 0.0, 0.0, 0.0)
+    x = 0.05
+    for _ in range(int(1.0 / DT)):
+        c.update(5.0, 2.0, 1.0, x, DT)  # forces are ignored: no force feedback
+        x = c.x_d_m  # a perfectly tracking actuator
+    assert c.x_d_m == pytest.approx(0.05 + 0.003, rel=1e-6)
+    for _ in range(int(15.0 / DT)):
+        c.update(0.0, 0.0, 0.0, c.x_d_m, DT)
+    assert c.x_d_m == pytest.approx(0.05 + ControllerConfig().stage_travel_m)
+
+
+# -- bumpless switching on the closed loop (sim plant + kernel) ----------------------------------
+
+def _closed_loop_switch(to_kind: str, to_mode: FeedbackMode, to_alpha: float, *gains: float):
+    """Run the kernel on the simulated plant (noise off, so the step is the switch's, not the
+    sensors'), switch at 1.0 s mid-insertion, return (|dF| at the switch, max |dF| just before)."""
+    import dataclasses
+
+    import numpy as np
+
+    from backend.config import Settings
+    from backend.plant import make_plant
+    from backend.runtime.kernel import CMD_CONTROL, Kernel
+    from backend.runtime.ring import Ring
+    from backend.types import EVENT_DTYPE, SAMPLE_DTYPE
+
+    s = Settings.build(env={})
+    dev = dataclasses.replace(s.device, tip_noise_n=0.0, shaft_noise_n=0.0, hand_noise_n=0.0, actuator_noise_n=0.0)
+    op = dataclasses.replace(s.operator, start_pos_m=0.035)  # 15 mm deep: tip and shaft in tissue
+    s = s.replace(device=dev, operator=op, controller=dataclasses.replace(s.controller, mode="tip", alpha=6.0))
+    n = int(1.5 / s.loop.dt_s)
+    samples = Ring(memoryview(bytearray(Ring.nbytes(SAMPLE_DTYPE, n))), 0, SAMPLE_DTYPE, n)
+    events = Ring(memoryview(bytearray(Ring.nbytes(EVENT_DTYPE, 64))), 0, EVENT_DTYPE, 64)
+    k = Kernel(s, make_plant("sim", s), samples, events)
+    i_sw = int(1.0 / s.loop.dt_s)
+    for i in range(n):
+        if i == i_sw:
+            k.apply(CMD_CONTROL, 1, float(to_mode), to_alpha, *gains)
+        k.step()
+    f = samples.rows[: samples.head]["command_force_n"]
+    d = np.abs(np.diff(f))
+    assert int(samples.rows[n - 1]["mode"]) == int(to_mode)
+    if to_kind == "gains":
+        return float(d[i_sw - 1]), float(d[i_sw - 200:i_sw - 1].max()), k
+    return float(d[i_sw - 1]), float(d[i_sw - 200:i_sw - 1].max())
+
+
+@pytest.mark.parametrize("to_mode, to_alpha", [(FeedbackMode.TIP_SHAFT, 9.0), (FeedbackMode.TIP, 3.0),
+                                              (FeedbackMode.TRANSPARENT, 1.0), (FeedbackMode.STAGE, 6.0)])
+def test_mode_and_alpha_switch_is_bumpless_on_the_closed_loop(to_mode, to_alpha):
+    step, before = _closed_loop_switch("control", to_mode, to_alpha)
+    assert step <= 0.1, f"actuator force stepped {step:.3f} N at the switch (before: {before:.3f} N/sample)"
+
+
+def test_gain_change_through_the_kernel_is_bumpless_and_guard_checked():
+    import math
+
+    from backend.runtime.kernel import CMD_CONTROL
+    from backend.types import EventKind, RejectReason
+
+    # k_a 2000 -> 1500 N/m and k_if 0.02 -> 0.015 m/(N s) mid-insertion; k_pf unchanged (NaN).
+    step, before, k = _closed_loop_switch("gains", FeedbackMode.TIP, 6.0, 0.015, math.nan, 1500.0)
+    assert step <= 0.1, f"actuator force stepped {step:.3f} N at the gain change (before: {before:.3f} N/sample)"
+    assert (k.ctrl.k_if, k.ctrl.k_pf, k.ctrl.k_a) == (0.015, 1.0e-4, 1500.0)
+    assert k.ctrl_cfg.k_a_n_per_m == 1500.0
+    # A set the guard refuses (k_a 20000 N/m: unstable at any alpha) and a negative gain change nothing.
+    for cmd_id, gains, reason in ((2, (math.nan, math.nan, 20000.0), RejectReason.UNSTABLE),
+                                  (3, (-0.01, math.nan, math.nan), RejectReason.INVALID_VALUE),
+                                  (4, (math.inf, math.nan, math.nan), RejectReason.INVALID_VALUE)):
+        k.apply(CMD_CONTROL, cmd_id, float(FeedbackMode.TIP), 6.0, *gains)
+        ev = k.events.rows[(k.events.head - 1) % k.events.capacity]
+        assert (int(ev["cmd_id"]), int(ev["kind"]), int(ev["code"])) == (cmd_id, EventKind.REJECTED, reason)
+        assert (k.ctrl.k_if, k.ctrl.k_pf, k.ctrl.k_a) == (0.015, 1.0e-4, 1500.0)
+    # The guard judges alpha with the gains in use: alpha 20 in tip mode is stable with the new
+    # gains (limit ~20.7 with the stiffest tissue front) but not with the defaults (limit ~17.0).
+    k.apply(CMD_CONTROL, 5, float(FeedbackMode.TIP), 20.0)
+    ev = k.events.rows[(k.events.head - 1) % k.events.capacity]
+    assert int(ev["kind"]) == EventKind.CONTROL and k.ctrl.alpha == 20.0

@@ -46,5 +46,7 @@ def test_overlapping_membranes_rejected():
 
 
 def test_negative_thickness_rejected():
-    with pytest.raises(ConfigError, match="tissue.thickness_m"):
-        TissueConfig(thickness_m=-0.01).validate()
+    from backend.config import LayerConfig
+
+    with pytest.raises(ConfigError, match=r"tissue\.layers\[0\]\.thickness_m: must be > 0"):
+        TissueConfig(layers=(LayerConfig(thickness_m=-0.01),)).validate()

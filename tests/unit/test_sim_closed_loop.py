@@ -15,13 +15,20 @@ from backend.runtime.ring import Ring
 from backend.types import EVENT_DTYPE, SAMPLE_DTYPE, EventKind, Phase, SafetyState
 
 
-def run_kernel(settings: Settings, seconds: float) -> tuple[Kernel, np.ndarray, np.ndarray]:
+def run_kernel(settings: Settings, seconds: float,
+               after_rupture_s: float | None = None) -> tuple[Kernel, np.ndarray, np.ndarray]:
+    """Kernel steps for `seconds`; with after_rupture_s, end that long after the membrane ruptures (if earlier)."""
     n = int(seconds / settings.loop.dt_s)
     samples = Ring(memoryview(bytearray(Ring.nbytes(SAMPLE_DTYPE, n))), 0, SAMPLE_DTYPE, n)
     events = Ring(memoryview(bytearray(Ring.nbytes(EVENT_DTYPE, 4096))), 0, EVENT_DTYPE, 4096)
     k = Kernel(settings, make_plant("sim", settings), samples, events)
-    for _ in range(n):
+    end = n
+    for i in range(n):
         k.step()
+        if after_rupture_s is not None and end == n and k.reading.true_membrane_state == 2:
+            end = min(n, i + 1 + int(after_rupture_s / settings.loop.dt_s))
+        if i + 1 >= end:
+            break
     return k, samples.rows[: samples.head].copy(), events.rows[: events.head].copy()
 
 
@@ -44,14 +51,20 @@ def test_deterministic_for_a_seed():
 def test_closed_loop_stable_through_a_membrane_insertion(mode, alpha):
     s = Settings.build(env={})
     s = s.replace(controller=dataclasses.replace(ControllerConfig(), mode=mode, alpha=alpha))
-    # Amplified tip+shaft feedback slows the virtual operator down: give it longer to get there.
-    _, rows, events = run_kernel(s, 32.0 if mode == "tip" else 50.0)
+    # Amplified feedback slows the virtual operator down (the hand must push alpha times the tip
+    # (+ shaft) force through its 300 N/m arm): at alpha 9 the membrane tears 32.1 s (tip) /
+    # 40.8 s (tip+shaft) into the run. Budget: the cycling operator's advance (15 -> 90 mm
+    # carriage at 2 mm/s, 42.5 s) plus its pause, i.e. while it still pushes; then 5 s of
+    # cutting beyond the membrane.
+    op = s.operator
+    budget_s = (op.target_pos_m - op.start_pos_m) / op.speed_mps + op.pause_s
+    _, rows, events = run_kernel(s, budget_s + 5.0, after_rupture_s=5.0)
     for name in ("pos_m", "tip_force_n", "shaft_force_n", "hand_force_n", "command_force_n"):
         assert np.isfinite(rows[name]).all(), name
     assert (rows["safety"] == SafetyState.NORMAL).all()
     assert np.abs(rows["command_force_n"]).max() <= 10.0
     assert rows["true_membrane_state"].max() == 2, "the needle should puncture the membrane"
-    # Bounded: no growing oscillation of the actuator command in the last 5 s of tissue cutting.
+    # Bounded: no growing oscillation through the run, including 5 s of cutting after the rupture.
     assert np.abs(rows["hand_force_n"]).max() < 10.0
     phases = [int(e["code"]) for e in events if e["kind"] == EventKind.PHASE]
     assert phases[:2] == [Phase.I, Phase.II]

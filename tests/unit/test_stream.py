@@ -53,3 +53,15 @@ def test_slow_client_drops_frames_but_never_events():
     assert [e.seq for e in events] == list(range(1, 11))
     assert 1 <= len(frames) <= 3
     assert frames[0].dropped_frames > 0
+
+
+def test_estimator_channels_reach_frames_from_a_kernel_run():
+    from backend.estimation.cli_evaluate import preset_settings, simulate
+
+    s = preset_settings("pork-ribs", 1)
+    rows, _, _ = simulate(s, 2.2)  # 2.2 s at 3 mm/s: the tip is 6.6 mm in, past the skin (5 mm)
+    f = build_frame(rows[-2500:], 25, lost=0)
+    for name in ("est_friction_n", "est_tip_force_n", "est_friction_error_n"):
+        _, mins, maxs = decimate(rows[-2500:][name], 25)
+        assert f.channels[name].min == mins.tolist() and f.channels[name].max == maxs.tolist()
+    assert max(f.channels["est_tip_force_n"].max) > 0.1  # the estimator really ran

@@ -1,82 +1,50 @@
-"""Tissue force law: air, cutting, friction linear in contact length, membrane tenting and rupture."""
+"""Tissue force law (flat-array functions): air, front indentation and rupture, cutting law, layer lookup."""
 
 from __future__ import annotations
 
 import math
 
-import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from backend.config import MembraneConfig, TissueConfig
-from backend.plant.tissue import INTACT, RUPTURED, TENTING, LayeredTissue
+from backend.config import LayerConfig, TissueConfig
+from backend.plant import tissue as T
+
+
+def _one_layer(**kw) -> tuple:
+    cfg = TissueConfig(layers=(LayerConfig(**kw),), membranes=())
+    tp = T.pack_tissue(cfg, 0.005)
+    return cfg, tp, T.new_state(tp)
 
 
 def test_no_force_in_air():
-    t = LayeredTissue(TissueConfig())
-    assert t.forces(-0.001, 0.002) == (0.0, 0.0, 0.0, 0.0)
-    assert t.layer_at(-0.001) == -1
+    _, tp, ts = _one_layer()
+    assert T.tip_force(tp, ts, -0.001, 0.002) == (0.0, 0.0, 0.0)
+    assert T.layer_at(tp, -0.001) == T.LAYER_AIR and T.layer_at(tp, 1.0) == T.LAYER_BEYOND
 
 
-def test_friction_is_linear_in_contact_length_when_sliding():
-    cfg = TissueConfig(membranes=())
-    t = LayeredTissue(cfg)
-    depths = np.linspace(0.006, 0.07, 30)
-    fr = np.array([t.forces(d, 0.002)[2] for d in depths])
-    contact = depths - cfg.tip_to_shaft_m
-    slope, icpt = np.polyfit(contact, fr, 1)
-    assert slope == pytest.approx(cfg.friction_n_per_m * math.tanh(0.002 / cfg.friction_slip_vel_mps), rel=1e-9)
-    assert icpt == pytest.approx(0.0, abs=1e-12)
-
-
-def test_cutting_force_follows_seed000_velocity_term():
-    cfg = TissueConfig(membranes=())
-    t = LayeredTissue(cfg)
-    v = 0.003
-    tip = t.forces(0.01, v)[0]
-    expected = (cfg.cutting_force_n + cfg.cutting_damping_n_s_per_m * v) * math.tanh(v / cfg.friction_slip_vel_mps)
-    assert tip == pytest.approx(expected)
-
-
-def test_membrane_tents_then_ruptures_and_grips_the_shaft():
-    m = MembraneConfig(depth_m=0.02, stiffness_n_per_m=250.0, rupture_force_n=0.35, shaft_grip_n=0.25)
-    t = LayeredTissue(TissueConfig(membranes=(m,)))
-    v = 0.001
-    for d in np.arange(0.0, 0.02, 1e-4):
-        t.forces(d, v)
-    tips = []
-    d = 0.02
-    fr_before = t.forces(d, v)[2]
-    while True:
+def test_front_indents_nonlinearly_then_ruptures_and_cutting_follows_seed000_eq2():
+    cfg, tp, ts = _one_layer(front_stiffness_n_per_m=50.0, front_stiffening_n_per_m2=2e4, rupture_force_n=0.2,
+                             cutting_force_n=0.1, cutting_damping_n_s_per_m=50.0)
+    u = 0.001
+    assert T.tip_force(tp, ts, u, 0.002)[0] == pytest.approx(50.0 * u + 2e4 * u * u)
+    d = 0.0
+    while ts[T.S_NPUNCT] == 0:
         d += 1e-5
-        tip, _, fr, _ = t.forces(d, v)
-        if t.state[0] == RUPTURED:
-            break
-        fr_before = fr
-        tips.append(tip)
-        assert t.state[0] in (TENTING, RUPTURED)
-    assert all(b >= a for a, b in zip(tips, tips[1:]))  # rises monotonically while tenting
-    assert max(tips) == pytest.approx(m.rupture_force_n, rel=0.02)
-    tip_after, _, fr_after = tip, None, fr
-    assert tip_after < 0.8 * max(tips)
-    assert fr_after > fr_before + 0.9 * m.shaft_grip_n * math.tanh(v / TissueConfig().friction_slip_vel_mps)
-
-
-def test_withdrawal_resets_the_phantom():
-    m = MembraneConfig(depth_m=0.01, rupture_force_n=0.05)
-    t = LayeredTissue(TissueConfig(membranes=(m,)))
-    for d in np.arange(0.0, 0.02, 1e-4):
-        t.forces(d, 0.002)
-    assert t.state[0] == RUPTURED
-    t.forces(-0.001, -0.002)
-    assert t.state[0] == INTACT and t.cut_depth_m == 0.0
+        T.update_state(tp, ts, d, 2e-4)
+    assert 50.0 * d + 2e4 * d * d >= 0.2 > 50.0 * (d - 1e-5) + 2e4 * (d - 1e-5) ** 2
+    v = 0.002
+    _, cut, dcut = T.tip_force(tp, ts, d, v)
+    lay = cfg.layers[0]
+    th = math.tanh(v / cfg.cutting_slip_vel_mps)
+    assert cut == pytest.approx((lay.cutting_force_n + lay.cutting_damping_n_s_per_m * v) * th)
+    assert dcut >= 0.0
 
 
 @given(depth=st.floats(-0.05, 0.2), vel=st.floats(-0.05, 0.05))
-def test_forces_finite_and_resist_motion(depth, vel):
-    t = LayeredTissue(TissueConfig())
-    tip, dtip, fr, dfr = t.forces(depth, vel)
-    assert all(math.isfinite(x) for x in (tip, dtip, fr, dfr))
-    assert fr * vel >= 0.0  # friction opposes motion
-    assert dfr >= 0.0 and dtip >= 0.0  # non-negative damping: the implicit step stays stable
+def test_tip_forces_finite_and_non_negative_damping(depth, vel):
+    _, tp, ts = _one_layer()
+    f_el, cut, dcut = T.tip_force(tp, ts, depth, vel)
+    assert all(math.isfinite(x) for x in (f_el, cut, dcut))
+    assert f_el >= 0.0 and cut >= 0.0 and dcut >= 0.0

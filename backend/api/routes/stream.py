@@ -5,8 +5,9 @@ from __future__ import annotations
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
 
 from backend import __version__
+from backend.api.routes.replay import replay_state
 from backend.api.schemas import HelloMsg
-from backend.api.stream import StreamClient
+from backend.api.stream import StreamClient, operator_may_see
 from backend.types import DISPLAY_CHANNELS
 
 router = APIRouter(prefix="/api", tags=["stream"])
@@ -28,15 +29,22 @@ async def stream(ws: WebSocket) -> None:
         version=__version__, role=role.value, dt_s=s.loop.dt_s, bucket_samples=s.api.bucket_samples,
         frame_rate_hz=s.api.frame_rate_hz, channels=list(DISPLAY_CHANNELS),
         tissue_surface_pos_m=s.tissue.surface_pos_m, tissue_thickness_m=s.tissue.thickness_m,
-        stroke_m=s.device.stroke_m, tip_to_shaft_m=s.tissue.tip_to_shaft_m,
+        stroke_m=s.device.stroke_m, tip_to_shaft_m=s.device.tip_to_shaft_m, replay=replay_state(rt),
     )
-    client = StreamClient()
+    client = StreamClient(role=role.value)
     rt.hub.clients.add(client)
     try:
         await ws.send_text(hello.model_dump_json())
         # Backfill recent events so a client that joins late sees the alarm state and last presses.
-        for ev in list(rt.hub.recent_events)[-BACKFILL_EVENTS:]:
+        blinded = rt.hub.blind_operator()
+        for ev in [e for e in rt.hub.recent_events
+                   if role.value != "operator" or operator_may_see(e, blinded)][-BACKFILL_EVENTS:]:
             await ws.send_text(ev.model_dump_json())
+        status = getattr(ws.app.state, "trial_status", None)
+        if status is not None:  # the current trial banner, role-filtered
+            msg = status(role.value)
+            if msg is not None:
+                await ws.send_text(msg.model_dump_json())
         while True:
             for msg in await client.next_messages():
                 await ws.send_text(msg.model_dump_json())

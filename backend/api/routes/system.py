@@ -10,7 +10,7 @@ from backend.api.auth import Role
 from backend.api.deps import Runtime, get_runtime, require
 from backend.api.schemas import Health, SafetyModel, State, StreamEnvelope
 from backend.api.stream import SAFETY_LABELS
-from backend.types import ALARM_MESSAGES, PHASE_LABELS, AlarmCode, FeedbackMode, Phase, SafetyState
+from backend.types import ALARM_MESSAGES, PHASE_LABELS, FeedbackMode, Phase, SafetyState
 
 router = APIRouter(prefix="/api", tags=["system"])
 
@@ -32,8 +32,20 @@ def health(rt: Runtime = Depends(get_runtime)) -> JSONResponse:
     return JSONResponse(body.model_dump(), status_code=200 if status == "ok" else 503)
 
 
+# Fields of State an operator does not get while a trial session is active (issue 7 blinding).
+BLINDED_STATE_FIELDS = ("pos_m", "tip_depth_m", "tip_force_n", "shaft_force_n", "hand_force_n", "actuator_force_n",
+                        "phase", "mode", "alpha")
+
+
 @router.get("/state", response_model=State)
-def state(rt: Runtime = Depends(get_runtime), _: Role = Depends(require(Role.OPERATOR))) -> State:
+def state(rt: Runtime = Depends(get_runtime), role: Role = Depends(require(Role.OPERATOR))) -> State:
+    full = _state(rt)
+    if role == Role.OPERATOR and rt.hub.blind_operator():
+        return full.model_copy(update={**dict.fromkeys(BLINDED_STATE_FIELDS), "blinded": True})
+    return full
+
+
+def _state(rt: Runtime) -> State:
     row = rt.hub.latest_row()
     stats = rt.loop.stats()
     if row is None:
@@ -60,5 +72,3 @@ def schema() -> dict:
     """JSON Schema of every stream message (the console and static pages read these shapes)."""
     return StreamEnvelope.model_json_schema()
 
-
-__all__ = ["router", "AlarmCode"]

@@ -1,0 +1,253 @@
+"""Trial sessions for supervision: create, schedule, next/confirm/start/finish/abort, export and report.
+
+Blinding: every condition-bearing answer is supervisor-only; the operator reads
+GET /api/trials/current (and the stream's `trial` messages) as "trial k of n", the state
+and its own presses. Bad input answers 409/422 with the reason and changes nothing.
+Persistence: each change is committed to the study store (when recording is on) before the
+answer; a failed commit undoes it and answers 503 (app.py's StoreError handler).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import secrets
+
+from fastapi import APIRouter, Depends, HTTPException, Request, status
+from fastapi.responses import HTMLResponse
+
+from backend import __version__
+from backend.api.auth import Role
+from backend.api.deps import Runtime, get_runtime, require
+from backend.api.routes.commands import send_and_wait
+from backend.api.schemas import (
+    AbortRequest, ConditionModel, ErrorBody, ScheduleEntry, ScoreMsg, SessionCreate, SessionInfo, TrialStatusMsg,
+)
+from backend.clock import wall_time_s
+from backend.runtime.kernel import CMD_CONTROL
+from backend.trials.manager import TrialManager, condition_settings
+from backend.trials.protocol import ProtocolError, load_protocol
+from backend.trials.scoring import SOURCE_TRUTH
+from backend.trials.report import clean_json, figures, render_html, session_record, session_rows
+from backend.trials.session import Session, SessionError, Trial, TrialTransitionError, config_hash
+from backend.trials.stats import summarize
+from backend.types import FeedbackMode
+
+router = APIRouter(prefix="/api/trials", tags=["trials"])
+_ERR = {401: {"model": ErrorBody}, 403: {"model": ErrorBody}, 409: {"model": ErrorBody}, 422: {"model": ErrorBody}}
+
+
+def get_trials(request: Request) -> TrialManager:
+    return request.app.state.trials
+
+
+def _cond(t: Trial) -> ConditionModel:
+    return ConditionModel(**t.scheduled.condition.as_dict())
+
+
+def phantom_text(t: Trial) -> str:
+    c = t.scheduled.condition
+    return f"membrane {c.membrane_thickness_mm:g} mm thick at {c.membrane_depth_mm:g} mm depth"
+
+
+def status_msg(m: TrialManager, role: str) -> TrialStatusMsg:
+    """The current trial's status; condition fields only for the supervisor role."""
+    s = m.active
+    if s is None:
+        return TrialStatusMsg(session_id=None, active=False, trial=0, n_trials=0, state="pending")
+    t = s.current
+    if t is None:  # between trials: show the last finished one, else the next
+        done = [x for x in s.trials if x.state.value in ("done", "aborted")]
+        t = done[-1] if done else s.next_pending
+    sup = role == Role.SUPERVISOR.value
+    return TrialStatusMsg(
+        session_id=s.id, active=True, trial=t.index + 1 if t else 0, n_trials=s.n,
+        practice=t.scheduled.practice if t else False, state=t.state.value if t else "pending",
+        presses=len(t.presses) if t else 0,
+        condition=_cond(t) if (sup and t) else None,
+        phantom=phantom_text(t) if (sup and t) else None,
+        phantom_confirmed=m.phantom_confirmed if sup else False,
+        abort_reason=t.abort_reason if (sup and t) else None,
+    )
+
+
+def broadcast(rt: Runtime, m: TrialManager) -> None:
+    rt.hub.publish(status_msg(m, Role.SUPERVISOR.value), status_msg(m, Role.OPERATOR.value))
+
+
+def _loop_time(rt: Runtime) -> float:
+    row = rt.hub.latest_row()
+    return float(row["t_s"]) if row is not None else 0.0
+
+
+def _active(m: TrialManager) -> Session:
+    if m.active is None:
+        raise HTTPException(status.HTTP_409_CONFLICT, "no trial session is active; create one first")
+    return m.active
+
+
+def _conflict(exc: Exception) -> HTTPException:
+    return HTTPException(status.HTTP_409_CONFLICT, str(exc))
+
+
+def _info(m: TrialManager, s: Session) -> SessionInfo:
+    return SessionInfo(session_id=s.id, participant=s.participant, operator=s.operator, protocol=s.protocol.name,
+                       protocol_sha256=s.protocol.source_sha256, seed=s.seed, n_trials=s.n,
+                       software_version=s.software_version, config_sha256=s.config_sha256,
+                       created_wall_s=s.created_wall_s, active=m.active is s)
+
+
+def _session(m: TrialManager, session_id: str) -> Session:
+    s = m.sessions.get(session_id)
+    if s is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no session {session_id!r}")
+    return s
+
+
+@router.post("/sessions", response_model=SessionInfo, status_code=201, responses=_ERR)
+def create_session(body: SessionCreate, rt: Runtime = Depends(get_runtime), m: TrialManager = Depends(get_trials),
+                   _: Role = Depends(require(Role.SUPERVISOR))) -> SessionInfo:
+    if m.active is not None:
+        raise HTTPException(status.HTTP_409_CONFLICT, f"session {m.active.id} is still active; finish or close it first")
+    try:
+        protocol = load_protocol(body.protocol)
+        seed = body.seed if body.seed is not None else secrets.randbits(32)
+        s = Session(participant=body.participant, operator=body.operator, protocol=protocol, seed=seed,
+                    software_version=__version__, config_sha256=config_hash(rt.settings),
+                    created_wall_s=wall_time_s())
+    except (ProtocolError, SessionError) as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY, str(exc)) from None
+    m.add(s)
+    broadcast(rt, m)
+    return _info(m, s)
+
+
+@router.get("/sessions", response_model=list[SessionInfo])
+def list_sessions(m: TrialManager = Depends(get_trials), _: Role = Depends(require(Role.SUPERVISOR))):
+    return [_info(m, s) for s in m.sessions.values()]
+
+
+@router.get("/sessions/{session_id}/schedule", response_model=list[ScheduleEntry], responses=_ERR)
+def schedule(session_id: str, m: TrialManager = Depends(get_trials), _: Role = Depends(require(Role.SUPERVISOR))):
+    s = _session(m, session_id)
+    return [ScheduleEntry(trial=t.index + 1, practice=t.scheduled.practice, state=t.state.value, condition=_cond(t),
+                          outcome=getattr(t.score, "outcome", None), abort_reason=t.abort_reason) for t in s.trials]
+
+
+@router.post("/sessions/close", response_model=TrialStatusMsg, responses=_ERR)
+def close_session(rt: Runtime = Depends(get_runtime), m: TrialManager = Depends(get_trials),
+                  _: Role = Depends(require(Role.SUPERVISOR))) -> TrialStatusMsg:
+    s = _active(m)
+    if s.running is not None:
+        raise HTTPException(status.HTTP_409_CONFLICT, f"trial {s.running.index + 1} is running; finish or abort it")
+    m.close_active(wall_time_s())
+    broadcast(rt, m)
+    return status_msg(m, Role.SUPERVISOR.value)
+
+
+@router.get("/current", response_model=TrialStatusMsg)
+def current(m: TrialManager = Depends(get_trials), role: Role = Depends(require(Role.OPERATOR))) -> TrialStatusMsg:
+    return status_msg(m, role.value)
+
+
+@router.post("/next", response_model=TrialStatusMsg, responses=_ERR)
+async def next_trial(rt: Runtime = Depends(get_runtime), m: TrialManager = Depends(get_trials),
+                     _: Role = Depends(require(Role.SUPERVISOR))) -> TrialStatusMsg:
+    """pending -> ready: the controller gets the condition's mode and alpha; the phantom must be confirmed."""
+    s = _active(m)
+    if s.current is not None:
+        raise _conflict(TrialTransitionError(f"trial {s.current.index + 1} is {s.current.state.value}; "
+                                             "finish or abort it first"))
+    nxt = s.next_pending
+    if nxt is None:
+        raise HTTPException(status.HTTP_409_CONFLICT, "every trial of this session is done or aborted")
+    target = condition_settings(rt.settings, nxt.scheduled.condition)
+    ev = await send_and_wait(rt, CMD_CONTROL, float(FeedbackMode.parse(target.controller.mode)),
+                             target.controller.alpha)
+    if ev.kind == "rejected":
+        raise HTTPException(status.HTTP_409_CONFLICT, f"controller refused the condition: {ev.message}")
+    await asyncio.to_thread(m.prepare_next)  # commits to the store (fsync): off the event loop
+    broadcast(rt, m)
+    return status_msg(m, Role.SUPERVISOR.value)
+
+
+@router.post("/confirm-phantom", response_model=TrialStatusMsg, responses=_ERR)
+def confirm_phantom(rt: Runtime = Depends(get_runtime), m: TrialManager = Depends(get_trials),
+                    _: Role = Depends(require(Role.SUPERVISOR))) -> TrialStatusMsg:
+    s = _active(m)
+    if s.current is None or s.current.state.value != "ready":
+        raise HTTPException(status.HTTP_409_CONFLICT, "no trial is ready: POST /api/trials/next first")
+    m.confirm_phantom()
+    broadcast(rt, m)
+    return status_msg(m, Role.SUPERVISOR.value)
+
+
+@router.post("/start", response_model=TrialStatusMsg, responses=_ERR)
+def start(rt: Runtime = Depends(get_runtime), m: TrialManager = Depends(get_trials),
+          _: Role = Depends(require(Role.SUPERVISOR))) -> TrialStatusMsg:
+    s = _active(m)
+    if s.running is not None:
+        raise HTTPException(status.HTTP_409_CONFLICT, f"trial {s.running.index + 1} is already running")
+    if s.current is not None and s.current.state.value == "ready" and not m.phantom_confirmed:
+        raise HTTPException(status.HTTP_409_CONFLICT,
+                            f"confirm the phantom first ({phantom_text(s.current)}): POST /api/trials/confirm-phantom")
+    try:
+        m.start(_loop_time(rt))
+    except TrialTransitionError as exc:
+        raise _conflict(exc) from None
+    broadcast(rt, m)
+    return status_msg(m, Role.SUPERVISOR.value)
+
+
+def _num(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+@router.post("/finish", response_model=ScoreMsg, responses=_ERR)
+def finish(rt: Runtime = Depends(get_runtime), m: TrialManager = Depends(get_trials),
+           _: Role = Depends(require(Role.SUPERVISOR))) -> ScoreMsg:
+    """running -> scoring -> done: score from the captured samples and the presses."""
+    s = _active(m)
+    if s.running is None:
+        raise HTTPException(status.HTTP_409_CONFLICT, "no trial is running")
+    try:
+        t, sc = m.finish(_loop_time(rt), SOURCE_TRUTH if rt.settings.plant == "sim" else "auto")
+    except ValueError as exc:
+        broadcast(rt, m)
+        raise _conflict(exc) from None
+    msg = ScoreMsg(session_id=s.id, trial=t.index + 1, condition=_cond(t), source=sc.source, outcome=sc.outcome,
+                   t_a_s=_num(sc.t_a_s), t_b_s=_num(sc.t_b_s), t_c_s=_num(sc.t_c_s), t_e_s=_num(sc.t_e_s),
+                   depth_c_m=_num(sc.depth_c_m), depth_e_m=_num(sc.depth_e_m), press_t_s=list(sc.press_t_s),
+                   time_to_membrane_s=_num(sc.time_to_membrane_s),
+                   pressing_velocity_mps=_num(sc.pressing_velocity_mps), peak_tip_force_n=sc.peak_tip_force_n,
+                   peak_hand_force_n=sc.peak_hand_force_n, overshoot_depth_m=_num(sc.overshoot_depth_m))
+    rt.hub.publish(msg, None)  # scores: supervisor only
+    broadcast(rt, m)
+    return msg
+
+
+@router.post("/abort", response_model=TrialStatusMsg, responses=_ERR)
+def abort(body: AbortRequest, rt: Runtime = Depends(get_runtime), m: TrialManager = Depends(get_trials),
+          _: Role = Depends(require(Role.SUPERVISOR))) -> TrialStatusMsg:
+    s = _active(m)
+    try:
+        m.abort(body.reason, _loop_time(rt))
+    except (TrialTransitionError, SessionError) as exc:
+        raise _conflict(exc) from None
+    broadcast(rt, m)
+    return status_msg(m, Role.SUPERVISOR.value) if m.active is s else TrialStatusMsg(
+        session_id=s.id, active=False, trial=s.n, n_trials=s.n, state="aborted")
+
+
+@router.get("/sessions/{session_id}/export", responses=_ERR)
+def export(session_id: str, m: TrialManager = Depends(get_trials), _: Role = Depends(require(Role.SUPERVISOR))):
+    """The session file `needle-console report SESSION` reads (NaN as null)."""
+    return clean_json(session_record(_session(m, session_id)))
+
+
+@router.get("/sessions/{session_id}/report", response_class=HTMLResponse, responses=_ERR)
+def report(session_id: str, m: TrialManager = Depends(get_trials), _: Role = Depends(require(Role.SUPERVISOR))):
+    s = _session(m, session_id)
+    summary = summarize(session_rows(s))
+    head = {k: v for k, v in session_record(s).items() if k != "trials"}
+    return HTMLResponse(render_html(summary, [head], figures(summary)))

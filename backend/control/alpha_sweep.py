@@ -1,0 +1,207 @@
+"""Seed 001 Fig. 5/9/10 reproduced: the imposed force profile through hand + device + sensors + controller, per alpha.
+
+Pure computation (no I/O, no clock); the CLI wrapper is backend/control/cli_evaluate.py.
+
+Profile (seed 001 §II-C, Fig. 5; the seed gives shapes, not values, so the levels are ours):
+tip force constant `TIP_BASE_N` for 0-15 s, a ramp to `TIP_PEAK_N` over 15-27 s, then a drop
+to zero (membrane rupture); shaft force rising linearly `SHAFT_RATE_N_PER_S` for the whole run.
+The levels keep |F_a| = (alpha - 1)*F_e below the 10 N limit up to alpha = 40 in tip mode,
+so the sweep measures the loop, not the actuator's saturation.
+
+Plant: the simulated device (`SimPlant`: carriage, four sensor beams, hand mass-spring-damper
+tracking a constant-velocity intended path, motor, calibration noise, encoder) with the
+tissue out of reach; the profile forces act on the inner needle (tip) and the outer needle
+(shaft) as external forces. Each step they are added to the bodies' momenta before
+`device.step`, which is exactly an extra force term in its semi-implicit update. The
+controller is `AdmittanceController.update` and the command goes through
+`SafetySupervisor.check/limit`, as in the kernel.
+
+Stability (per alpha) is judged on a *noise-free twin* of the run: the same plant, sensor
+beams, full scales and 0.01 mm encoder, with the calibration noise set to zero. Sensor noise
+drives a lightly damped but stable loop to a noise-level buzz that looks like the
+quantiser-bounded limit cycle of an unstable one; without noise a stable loop is quiet.
+A run is *unstable* if
+1. a safety alarm trips in either run (counted as unstable, reason `tripped:<ALARM>`), or
+2. any reading or command is not finite (`nonfinite`), or
+3. it oscillates by itself: in the noise-free run, the median over 0.5 s windows (from
+   `SETTLE_S` to the rupture) of the RMS of the high-passed command (command minus its
+   10 ms moving mean) exceeds `OSC_LIMIT_N` = 0.05 N (`oscillation`). Stable runs sit at
+   the encoder's quantisation ripple (<= 0.035 N); a growing mode grows from there until
+   the quantiser or a trip bounds it (>= 0.08 N measured), or
+4. it is bounded only by the clamps: the command reaches +-10 N (`clamped`; the profile
+   itself needs <= 7.8 N).
+Otherwise it is stable: bounded, and no oscillation beyond the quantisation ripple.
+RMSE(F_h/alpha - F_t) comes from the run *with* noise (measured hand force, imposed tip force).
+`duration_s` < 30 s stops the run early (tests use 6 s: the constant-tip phase only); the
+verdict then uses the windows from `SETTLE_S` to the end. A time-compressed profile is not
+offered: compressing it 5x moved the tip-mode verdict from alpha 32 to 26, so the shape's
+time scale is part of the experiment.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from backend.config import OperatorConfig, Settings
+from backend.control.admittance import AdmittanceController
+from backend.control.safety import SafetySupervisor
+from backend.plant import device
+from backend.plant.sim import SimPlant
+from backend.types import AlarmCode, Command, FeedbackMode, SafetyState
+
+TIP_BASE_N = 0.05
+TIP_PEAK_N = 0.20
+RAMP_START_S, RUPTURE_S = 15.0, 27.0
+SHAFT_RATE_N_PER_S = 0.005
+DURATION_S = 30.0
+HAND_SPEED_MPS = 0.002
+SETTLE_S = 2.0
+OSC_WINDOW_S = 0.5
+OSC_MEAN_S = 0.010
+OSC_LIMIT_N = 0.05
+
+
+def profile(t_s: float) -> tuple[float, float]:
+    """(tip force N, shaft force N) at `t_s`, seed 001 Fig. 5 shape."""
+    t = t_s
+    if t < RAMP_START_S:
+        tip = TIP_BASE_N
+    elif t < RUPTURE_S:
+        tip = TIP_BASE_N + (TIP_PEAK_N - TIP_BASE_N) * (t - RAMP_START_S) / (RUPTURE_S - RAMP_START_S)
+    else:
+        tip = 0.0
+    return tip, SHAFT_RATE_N_PER_S * t
+
+
+def sweep_settings(base: Settings, mode: str, alpha: float) -> Settings:
+    """`base` with the tissue out of reach, a constant-velocity hand path, and the mode/alpha set."""
+    tissue = dataclasses.replace(base.tissue, surface_pos_m=base.device.stroke_m, membranes=())
+    op = OperatorConfig(policy="constant", speed_mps=HAND_SPEED_MPS, start_pos_m=0.005,
+                        target_pos_m=0.005 + HAND_SPEED_MPS * DURATION_S)
+    ctrl = dataclasses.replace(base.controller, mode=mode, alpha=alpha)
+    return base.replace(tissue=tissue, operator=op, controller=ctrl)
+
+
+@dataclass(frozen=True, slots=True)
+class RunResult:
+    alpha: float
+    rmse_n: float  # RMSE(F_h/alpha - F_t) over the run, measured hand force vs the imposed tip force
+    stable: bool
+    reason: str  # "" if stable, else why not (tripped:<ALARM>, nonfinite, oscillation, clamped)
+    osc_rms_n: float  # noise-free run: median windowed RMS of the high-passed command
+    max_abs_command_n: float
+
+
+@dataclass(frozen=True, slots=True)
+class Trace:
+    t_s: np.ndarray
+    tip_n: np.ndarray  # imposed
+    hand_n: np.ndarray  # measured
+    command_n: np.ndarray
+
+
+def simulate(settings: Settings, duration_s: float = DURATION_S) -> tuple[Trace, AlarmCode]:
+    """Run the profile through the closed loop; returns the trace and the first safety alarm (NONE if none)."""
+    dt = settings.loop.dt_s
+    plant = SimPlant(settings)
+    ctrl = AdmittanceController(settings.controller, settings.safety)
+    sup = SafetySupervisor(settings.safety, settings.device, dt)
+    r = plant.reading
+    ctrl.reset(r.pos_m)
+    ds, dp = plant.ds, plant.dp
+    kt, ks = dt / dp[device.D_MT], dt / dp[device.D_MS]
+    n = int(round(duration_s / dt))
+    t = np.arange(1, n + 1) * dt
+    tip = np.empty(n)
+    hand = np.empty(n)
+    cmd_n = np.empty(n)
+    cmd = Command(0.0)
+    first = AlarmCode.NONE
+    for i in range(n):
+        ft, fs = profile((i + 1) * dt)
+        ds[device.V_T] -= kt * ft
+        ds[device.V_S] -= ks * fs
+        r = plant.step(cmd, dt)
+        code = sup.check(r, 0.0)
+        if code and first == AlarmCode.NONE:
+            first = AlarmCode(code)
+        if sup.state == SafetyState.NORMAL:
+            f = ctrl.update(r.hand_force_n, r.tip_force_n, r.shaft_force_n, r.pos_m, dt)
+        else:
+            f = 0.0
+        cmd.force_n = sup.limit(f, r)
+        tip[i] = ft
+        hand[i] = r.hand_force_n
+        cmd_n[i] = cmd.force_n
+    return Trace(t, tip, hand, cmd_n), first
+
+
+def oscillation_rms(command_n: np.ndarray, dt_s: float) -> np.ndarray:
+    """RMS per OSC_WINDOW_S window of the command minus its OSC_MEAN_S moving mean (N)."""
+    w = max(1, int(round(OSC_MEAN_S / dt_s)))
+    kernel = np.ones(w) / w
+    hp = command_n - np.convolve(command_n, kernel, mode="same")
+    hp = hp[w:-w] if hp.size > 2 * w else hp
+    m = max(1, int(round(OSC_WINDOW_S / dt_s)))
+    k = hp.size // m
+    return np.sqrt(np.mean(hp[: k * m].reshape(k, m) ** 2, axis=1))
+
+
+def quiet(settings: Settings) -> Settings:
+    """The noise-free twin: calibration noise off, everything else (encoder, full scales) kept."""
+    dev = dataclasses.replace(settings.device, tip_noise_n=0.0, shaft_noise_n=0.0, hand_noise_n=0.0,
+                              actuator_noise_n=0.0)
+    return settings.replace(device=dev)
+
+
+def evaluate(settings: Settings, duration_s: float = DURATION_S) -> RunResult:
+    """One alpha: simulate with noise (RMSE) and without (stability); see the module docstring."""
+    alpha = settings.controller.alpha
+    if FeedbackMode.parse(settings.controller.mode) == FeedbackMode.TRANSPARENT:
+        alpha = 1.0
+    dt = settings.loop.dt_s
+    tr, alarm = simulate(settings, duration_s)
+    tq, alarm_q = simulate(quiet(settings), duration_s)
+    finite = all(bool(np.isfinite(a).all()) for a in (tr.hand_n, tr.command_n, tq.hand_n, tq.command_n))
+    rmse = float(np.sqrt(np.mean((tr.hand_n / alpha - tr.tip_n) ** 2))) if finite else math.inf
+    osc = math.inf
+    peak = math.inf
+    if finite:
+        i0, i1 = int(SETTLE_S / dt), int(min(RUPTURE_S, duration_s) / dt)
+        osc = float(np.median(oscillation_rms(tq.command_n[i0:i1], dt)))
+        peak = float(max(np.abs(tr.command_n).max(), np.abs(tq.command_n).max()))
+    limit = min(settings.safety.max_force_n, settings.device.max_force_n)
+    first = alarm if alarm != AlarmCode.NONE else alarm_q
+    if first != AlarmCode.NONE:
+        reason = f"tripped:{first.name}"
+    elif not finite:
+        reason = "nonfinite"
+    elif osc > OSC_LIMIT_N:
+        reason = "oscillation"
+    elif peak >= limit * 0.999:
+        reason = "clamped"
+    else:
+        reason = ""
+    return RunResult(alpha, rmse, reason == "", reason, osc, peak)
+
+
+def sweep(base: Settings, mode: str, alphas: list[float], duration_s: float = DURATION_S) -> list[RunResult]:
+    return [evaluate(sweep_settings(base, mode, a), duration_s) for a in alphas]
+
+
+def summarise(mode: str, results: list[RunResult]) -> dict:
+    """The JSON document of `evaluate alpha`: mode, onset_alpha, min_rmse_alpha, points."""
+    unstable = [r.alpha for r in results if not r.stable]
+    stable = [r for r in results if r.stable]
+    best = min(stable, key=lambda r: r.rmse_n) if stable else None
+    return {
+        "mode": mode,
+        "onset_alpha": min(unstable) if unstable else None,
+        "min_rmse_alpha": best.alpha if best else None,
+        "points": [{"alpha": r.alpha, "rmse_n": r.rmse_n, "stable": r.stable, "reason": r.reason,
+                    "osc_rms_n": r.osc_rms_n, "max_abs_command_n": r.max_abs_command_n} for r in results],
+    }

@@ -1,0 +1,63 @@
+"""The one place that decides whether the plant's flat-array kernels are compiled by numba.
+
+`njit` compiles with numba (cached on disk) when numba is importable; otherwise, and under
+NUMBA_DISABLE_JIT=1, the functions run as plain Python on the same arrays.
+
+Why the stamp: numba's on-disk cache checks only the source file of the function itself,
+so `device.step` compiled against an older `tissue.py` (whose functions it inlines) would
+keep running the old force law after tissue.py changed. Before anything is compiled, the
+cache files of KERNEL_MODULES are dropped when the combined source hash differs from the
+stamp written next to them (in __pycache__; with NUMBA_CACHE_DIR set, that
+directory is the user's to clear).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+try:
+    from numba import njit as _numba_njit
+except ImportError:  # pragma: no cover - numba is a declared dependency
+    _numba_njit = None
+
+_HERE = Path(__file__).resolve().parent
+# Modules whose njit functions call each other across files (keep in sync with the imports).
+KERNEL_MODULES = ("_jit", "tissue", "device", "sensors", "batch")
+
+
+def _sources_hash() -> str:
+    h = hashlib.sha1()
+    for name in KERNEL_MODULES:
+        p = _HERE / f"{name}.py"
+        h.update(name.encode())
+        h.update(p.read_bytes() if p.exists() else b"")
+    return h.hexdigest()
+
+
+def _drop_stale_cache(cache_dir: Path) -> None:
+    """Remove the kernels' numba cache files in `cache_dir` if the sources changed since they were written."""
+    stamp = cache_dir / "plant-kernels.sha1"
+    digest = _sources_hash()
+    try:
+        if stamp.read_text() == digest:
+            return
+    except OSError:
+        pass
+    try:
+        for name in KERNEL_MODULES:
+            for f in list(cache_dir.glob(f"{name}.*.nbi")) + list(cache_dir.glob(f"{name}.*.nbc")):
+                f.unlink(missing_ok=True)
+        cache_dir.mkdir(exist_ok=True)
+        stamp.write_text(digest)
+    except OSError:  # read-only checkout: numba falls back to its user cache dir
+        pass
+
+
+if _numba_njit is not None and not os.environ.get("NUMBA_CACHE_DIR"):
+    _drop_stale_cache(_HERE / "__pycache__")
+
+
+def njit(fn):
+    return fn if _numba_njit is None else _numba_njit(cache=True)(fn)

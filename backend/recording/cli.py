@@ -1,0 +1,79 @@
+"""`needle-console replay FILE` and `needle-console export SESSION`: the recording subcommands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from backend.config import ConfigError
+    from backend.recording.mcap_io import RecordingFormatError, read_recording
+    from backend.recording.replay import per_phase_errors, replay
+
+    try:
+        data = read_recording(args.file)
+        est = None
+        if args.estimator:
+            from backend.estimation.friction import EstimatorConfig
+
+            est = EstimatorConfig(variant=args.estimator).validate()
+        res = replay(data, estimator=est)
+    except (RecordingFormatError, ConfigError, ValueError, KeyError, TypeError) as exc:
+        msg = str(exc) if str(args.file) in str(exc) else f"{args.file}: {exc}"
+        print(f"needle-console replay: {msg}", file=sys.stderr)
+        return 2
+    report = {
+        "file": str(args.file), "samples": int(len(res.samples)), "truncated": data.truncated,
+        "from_loop_start": res.from_loop_start, "estimator": args.estimator or "recorded",
+        "identical_to_live": res.identical, "compared_columns": res.compared, "mismatched_samples": res.mismatches,
+        "not_replayable": res.not_replayable, "unrecorded_reading_fields": res.unrecorded_reading_fields,
+        "per_phase_errors": per_phase_errors(res.samples),
+    }
+    text = json.dumps(report, indent=2)
+    if args.json:
+        Path(args.json).write_text(text)
+    print(text)
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from backend.config import RecordingConfig
+    from backend.recording.export import ExportError, export
+    from backend.recording.mcap_io import RecordingFormatError
+    from backend.recording.store import STORE_FILE, Store
+
+    data_dir = RecordingConfig(data_dir=args.data_dir or os.environ.get("NEEDLE_CONSOLE_DATA", "")).data_path
+    db = data_dir / STORE_FILE
+    if not db.exists():
+        print(f"needle-console export: no store at {db}", file=sys.stderr)
+        return 2
+    store = Store(db)
+    try:
+        out = Path(args.out or f"export-{args.session.replace(':', '-')}")
+        summary = export(store, args.session, out)
+    except (ExportError, RecordingFormatError) as exc:
+        print(f"needle-console export: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        store.close()
+    print(f"exported {len(summary['recordings'])} recording(s) to {out}/")
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("replay", help="re-run a recording through estimator and detectors; per-phase errors")
+    p.add_argument("file", help="an MCAP recording (data/recordings/*.mcap)")
+    p.add_argument("--estimator", default=None, help="friction estimator variant (paper | phase-aware); "
+                   "default: the recorded one")
+    p.add_argument("--json", default=None, help="also write the report to this file")
+    p.set_defaults(func=_replay)
+    p = sub.add_parser("export", help="write one CSV per recording (units in the header) and a summary")
+    p.add_argument("session", help="session id, or run:N for a backend run")
+    p.add_argument("--format", choices=("csv",), default="csv")
+    p.add_argument("--out", default=None, help="output directory (default export-SESSION)")
+    p.add_argument("--data-dir", default=None, help="data directory (default $NEEDLE_CONSOLE_DATA or ./data)")
+    p.set_defaults(func=_export)

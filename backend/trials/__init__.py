@@ -1,0 +1,1 @@
+"""Trial protocol engine: protocols and schedules, blinded sessions, scoring, statistics and reports."""

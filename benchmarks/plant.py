@@ -1,0 +1,103 @@
+"""Benchmark the simulated plant: simulated seconds per wall second for one trial (goal >= 100x real time).
+
+One trial = seed 001's brain phantom (0.8 mm membrane at 35 mm), a constant 2 mm/s hand
+path from 15 mm above the surface to 70 mm deep, 45.5 s simulated at dt = 0.2 ms. Three ways:
+  live_step   SimPlant.step per sample from Python (the 5 kHz loop's path: operator policy,
+              device.step, sensor noise/saturation/encoder into the Reading)
+  compiled    SimPlant.run: the full plant (the same batch.plant_step = device.step +
+              sensors.measure: noise from the pre-drawn stream, saturation, encoder) with the
+              loop compiled too; the operator path and the noise are generated inside the
+              timed call. Gives the same readings as live_step for the same seed
+              (tests/unit/test_plant_device.py).
+  kernel      the full Kernel.step (plant + safety + controller + detectors + estimator + rings),
+              as `needle-console simulate` runs it (a shorter 10 s slice)
+Best of 3 runs each (compile time excluded by a warm-up).
+
+    python benchmarks/plant.py --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+from backend.config import Settings
+from backend.plant.presets import with_membranes
+from backend.plant.sim import SimPlant
+from backend.plant.simulate import default_seconds, run_trial
+from backend.types import Command
+
+
+def trial_settings() -> Settings:
+    s = Settings.build(env={}, preset="brain-phantom")
+    return s.replace(tissue=with_membranes(s.tissue, (0.035,), 0.0008),
+                     operator=dataclasses.replace(s.operator, policy="constant"))
+
+
+def best_of(fn, runs: int = 3) -> float:
+    fn()  # warm-up (numba compiles or loads its cache)
+    best = float("inf")
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", required=True)
+    args = ap.parse_args()
+    s = trial_settings()
+    dt = s.loop.dt_s
+    seconds = default_seconds(s)
+    n = int(round(seconds / dt))
+    cmd = Command(0.0)
+
+    def live():
+        plant = SimPlant(s)
+        step = plant.step
+        for _ in range(n):
+            step(cmd, dt)
+        return plant
+
+    def compiled():
+        plant = SimPlant(s)
+        plant.run(n, 0.0, dt)
+        return plant
+
+    kernel_s = 10.0
+    t_live = best_of(live)
+    ruptures_live = live().reading.true_punctures
+    t_comp = best_of(compiled)
+    ruptures_comp = compiled().reading.true_punctures
+    t_kernel = best_of(lambda: run_trial(s, kernel_s), runs=1)
+    result = {
+        "benchmark": "plant",
+        "trial": "brain-phantom, 0.8 mm membrane at 35 mm, constant 2 mm/s hand path, dt 0.2 ms",
+        "simulated_s": seconds,
+        "steps": n,
+        "live_step_wall_s": t_live,
+        "live_step_realtime_factor": seconds / t_live,
+        "live_step_us": 1e6 * t_live / n,
+        "live_step_ruptures": ruptures_live,
+        "compiled_wall_s": t_comp,
+        "compiled_realtime_factor": seconds / t_comp,
+        "compiled_step_us": 1e6 * t_comp / n,
+        "compiled_ruptures": ruptures_comp,
+        "kernel_simulated_s": kernel_s,
+        "kernel_realtime_factor": kernel_s / t_kernel,
+        "kernel_step_us": 1e6 * t_kernel / (kernel_s / dt),
+    }
+    Path(args.json).write_text(json.dumps(result, indent=2))
+    json.dump(result, sys.stdout, indent=2)
+    print()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

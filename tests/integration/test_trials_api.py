@@ -1,0 +1,147 @@
+"""Trial sessions over the real API: create, schedule (supervisor only), blinded stream and /api/state,
+press rules, score, report, and every change committed to the study store."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import httpx
+import pytest
+from websockets.sync.client import connect
+
+from backend.recording.store import STORE_FILE, Store
+from backend.trials.protocol import load_protocol, make_schedule
+from tests.conftest import start_console, stop_console
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.fixture(scope="module")
+def rc(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("trials")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("NEEDLE_CONSOLE_DATA", str(tmp / "data"))  # a store of this test's own
+    rc = start_console(tmp)
+    rc.data_dir = tmp / "data"
+    yield rc
+    stop_console(rc)
+    mp.undo()
+
+
+def _post(rc, path, role="supervisor", **kw):
+    return httpx.post(rc.api_url + path, headers=rc.headers(role), timeout=5.0, **kw)
+
+
+def _get(rc, path, role="supervisor"):
+    return httpx.get(rc.api_url + path, headers=rc.headers(role), timeout=10.0)
+
+
+def _drain(ws, seconds):
+    out, end = [], time.monotonic() + seconds
+    while time.monotonic() < end:
+        try:
+            out.append(json.loads(ws.recv(timeout=0.3)))
+        except TimeoutError:
+            pass
+    return out
+
+
+def test_session_lifecycle_blinding_and_bad_input(rc):
+    ws_url = rc.api_url.replace("http", "ws") + "/api/stream?token="
+    assert _post(rc, "/api/press", "operator").status_code == 200  # no session: presses as before
+    bad = _post(rc, "/api/trials/sessions", json={"participant": "P01", "operator": "OP1", "protocol": "seed999"})
+    assert bad.status_code == 422 and "unknown protocol" in bad.json()["detail"]
+    name = _post(rc, "/api/trials/sessions", json={"participant": "Alice", "operator": "OP1"})
+    assert name.status_code == 422 and "session.participant" in name.json()["detail"]
+    assert _post(rc, "/api/trials/sessions", "operator", json={"participant": "P01", "operator": "OP1"}).status_code == 403
+    assert _get(rc, "/api/trials/current", "operator").json()["active"] is False
+
+    r = _post(rc, "/api/trials/sessions", json={"participant": "P01", "operator": "OP1", "seed": 5})
+    assert r.status_code == 201, r.text
+    sid = r.json()["session_id"]
+    assert r.json()["n_trials"] == 36 and r.json()["seed"] == 5 and len(r.json()["config_sha256"]) == 64
+    assert _post(rc, "/api/trials/sessions", json={"participant": "P02", "operator": "OP1"}).status_code == 409
+
+    assert _get(rc, f"/api/trials/sessions/{sid}/schedule", "operator").status_code == 403
+    sched = _get(rc, f"/api/trials/sessions/{sid}/schedule").json()
+    expected = make_schedule(load_protocol("seed001"), 5)
+    assert [s["condition"] for s in sched] == [t.condition.as_dict() for t in expected]
+
+    op_state = _get(rc, "/api/state", "operator").json()
+    assert op_state["blinded"] is True
+    assert all(op_state[k] is None for k in ("mode", "alpha", "phase", "tip_force_n", "hand_force_n", "tip_depth_m"))
+    assert _get(rc, "/api/state").json()["blinded"] is False
+    presses_before = _get(rc, "/api/state").json()["presses"]
+    no_trial = _post(rc, "/api/press", "operator")
+    assert no_trial.status_code == 409 and "no trial is running" in no_trial.json()["detail"]
+    assert _get(rc, "/api/state").json()["presses"] == presses_before  # nothing changed
+
+    with connect(ws_url + rc.operator_token, open_timeout=5.0, max_size=2**23) as op, \
+         connect(ws_url + rc.supervisor_token, open_timeout=5.0, max_size=2**23) as sup:
+        nxt = _post(rc, "/api/trials/next")
+        assert nxt.status_code == 200, nxt.text
+        cond = nxt.json()["condition"]
+        assert cond == expected[0].condition.as_dict() and nxt.json()["state"] == "ready"
+        st = _get(rc, "/api/state").json()
+        assert st["mode"] == cond["feedback"] and st["alpha"] == cond["alpha"]
+        early = _post(rc, "/api/trials/start")
+        assert early.status_code == 409 and "confirm the phantom" in early.json()["detail"]
+        assert _post(rc, "/api/trials/confirm-phantom").status_code == 200
+        assert _post(rc, "/api/trials/start").json()["state"] == "running"
+        again = _post(rc, "/api/trials/start")
+        assert again.status_code == 409 and "already running" in again.json()["detail"]
+        assert _post(rc, "/api/trials/next").status_code == 409  # a second trial cannot become current
+        time.sleep(1.0)
+        ack = _post(rc, "/api/press", "operator")
+        assert ack.status_code == 200, ack.text
+        time.sleep(0.5)
+        cur = _get(rc, "/api/trials/current", "operator").json()
+        assert cur["trial"] == 1 and cur["n_trials"] == 36 and cur["presses"] == 1 and cur["state"] == "running"
+        assert cur["condition"] is None and cur["phantom"] is None
+        score = _post(rc, "/api/trials/finish")
+        assert score.status_code == 200, score.text
+        score = score.json()
+        assert score["source"] == "simulation-truth" and score["press_t_s"] == [ack.json()["loop_time_s"]]
+        assert score["outcome"] in ("success", "false_positive", "overshoot")
+        op_msgs, sup_msgs = _drain(op, 1.0), _drain(sup, 0.5)
+
+    op_types = {m["type"] for m in op_msgs}
+    assert "frame" not in op_types and "score" not in op_types, op_types
+    assert all(m["kind"] in ("press", "alarm", "estop", "alarm_ack", "loop_started", "rejected")
+               for m in op_msgs if m["type"] == "event")
+    trial_op = [m for m in op_msgs if m["type"] == "trial"]
+    assert trial_op and all(m["condition"] is None and m["phantom"] is None for m in trial_op)
+    assert {"frame", "score", "trial"} <= {m["type"] for m in sup_msgs}
+    assert any(m["type"] == "trial" and m["condition"] == cond for m in sup_msgs)
+    ev = _get(rc, "/api/events", "operator").json()
+    assert all(e["kind"] not in ("control", "phase") for e in ev)
+
+    assert _post(rc, "/api/trials/abort", json={"reason": ""}).status_code == 422
+    assert _post(rc, "/api/trials/abort", json={"reason": "phantom slipped"}).json()["abort_reason"] == "phantom slipped"
+    rec = _get(rc, f"/api/trials/sessions/{sid}/export").json()
+    assert rec["trials"][0]["outcome"] == score["outcome"] and rec["trials"][1]["state"] == "aborted"
+    rep = _get(rc, f"/api/trials/sessions/{sid}/report")
+    assert rep.status_code == 200 and "data:image/png;base64," in rep.text
+    assert _post(rc, "/api/trials/sessions/close").status_code == 200
+    assert _post(rc, "/api/press", "operator").status_code == 200  # unblinded again
+    assert _get(rc, "/api/state", "operator").json()["blinded"] is False
+
+    # Everything above was committed to the study store before each answer.
+    st = Store(rc.data_dir / STORE_FILE)
+    try:
+        assert st.execute("SELECT state, participant FROM sessions WHERE id=?", (sid,)) == [("closed", "P01")]
+        assert st.execute("SELECT COUNT(*) FROM conditions WHERE session_id=?", (sid,)) == [(36 * 4,)]
+        trials = st.execute("SELECT trial_index, state, run_id, detail FROM trials WHERE session_id=? "
+                            "AND trial_index < 2 ORDER BY trial_index", (sid,))
+        assert [t[1] for t in trials] == ["done", "aborted"] and trials[0][2] is not None
+        stored_press = json.loads(trials[0][3])["presses"][0]
+        assert stored_press["t_s"] == ack.json()["loop_time_s"]
+        # The press row the recorder keeps for that event (same run, same event seq).
+        assert st.execute("SELECT press_id FROM presses WHERE run_id=? AND event_seq=?",
+                          (trials[0][2], stored_press["event_seq"])) == [(ack.json()["press_id"],)]
+        outcome = st.execute("SELECT detail FROM scores WHERE session_id=? AND trial_index=0 AND name='outcome'",
+                             (sid,))
+        assert json.loads(outcome[0][0]) == score["outcome"]
+    finally:
+        st.close()
