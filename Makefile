@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
 ARGS   ?=
 
-.PHONY: run test install install-test chromium bench clean
+.PHONY: run test lint install install-test chromium bench clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -33,11 +33,18 @@ chromium:
 run: install
 	$(VENV)/bin/needle-console run $(ARGS)
 
-test: install-test chromium
+# Pyflakes-level checks (undefined names, unused imports, shadowing bugs) before the tests.
+lint: install-test
+	$(PY) -m ruff check --select F,E9 backend console tests benchmarks
+
+test: install-test chromium lint
 	$(PY) -m pytest $(ARGS)
 
+# Each benchmark writes JSON; kill_recording.py (about 20 min for 100 kills) is run by hand.
 bench: install-test
 	$(PY) benchmarks/loop.py --json benchmarks/results/loop.json
+	$(PY) benchmarks/plant.py --json benchmarks/results/plant.json
+	$(PY) benchmarks/estimator.py --json benchmarks/results/estimator.json
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis

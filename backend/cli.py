@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import signal
 import subprocess
@@ -23,6 +24,9 @@ def _add_plant_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default=None,
                    help="simulated plant preset: brain-phantom, pork-ribs, homogeneous (or NEEDLE_CONSOLE_PRESET)")
     p.add_argument("--tissue", default=None, metavar="FILE", help="tissue TOML/JSON file (replaces the preset's tissue)")
+    p.add_argument("--operator", default=None, metavar="POLICY",
+                   help="simulated operator policy (cycle, constant, move-pause-move, stop-after-puncture, "
+                        "manual: driven live from the console / POST /api/operator)")
     p.add_argument("--replay", default=None, metavar="FILE",
                    help="show a recording (MCAP) like a live run: no actuator, speed x0.25-x8 and pause from the console")
 
@@ -31,10 +35,12 @@ def _settings(args: argparse.Namespace) -> Settings:
     """Settings from the environment and the CLI; with --replay, the recording's configuration."""
     settings = Settings.build(host=args.host, api_port=args.api_port, console_port=args.console_port,
                               preset=None if args.replay else args.preset, tissue_file=None if args.replay else args.tissue)
+    if args.operator and not args.replay:
+        settings = settings.replace(operator=dataclasses.replace(settings.operator, policy=args.operator))
     if not args.replay:
         return settings
-    if args.preset or args.tissue:
-        raise ConfigError("--replay uses the recorded configuration; drop --preset/--tissue")
+    if args.preset or args.tissue or args.operator:
+        raise ConfigError("--replay uses the recorded configuration; drop --preset/--tissue/--operator")
     from backend.recording.replay import live_settings
 
     try:

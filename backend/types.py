@@ -91,6 +91,7 @@ class EventKind(IntEnum):
     MEMBRANE_CONTACT = 11  # tip force rising against its cutting baseline
     EXIT = 12  # tip left the far side (seed 000 phase III)
     REPLAY = 13  # replay pacing changed or the recording ended; code = ReplayStatus, value = speed
+    OPERATOR = 14  # manual operator: intended hand velocity applied; value = velocity (m/s)
 
 
 class ReplayStatus(IntEnum):
@@ -260,6 +261,7 @@ class RejectReason(IntEnum):
     UNKNOWN_COMMAND = 4
     INVALID_VALUE = 5
     UNSTABLE = 6  # refused by the stability guard (backend/control/stability.py); event value = alpha limit
+    NOT_MANUAL = 7  # an operator velocity for a plant whose operator policy is not `manual`
 
 
 REJECT_MESSAGES = {
@@ -269,6 +271,7 @@ REJECT_MESSAGES = {
     RejectReason.UNKNOWN_COMMAND: "unknown command",
     RejectReason.INVALID_VALUE: "invalid value",
     RejectReason.UNSTABLE: "refused by the stability guard: alpha above the stability limit (event value)",
+    RejectReason.NOT_MANUAL: "the plant's operator is not manual (start with --operator manual)",
 }
 
 

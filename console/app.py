@@ -65,6 +65,12 @@ class ConsoleApp:
         self.replay_speed.on_update(lambda _event: self._set_replay(speed=REPLAY_SPEEDS[self.replay_speed.value]))
         self.replay_pause.on_click(lambda _event: self._set_replay(
             paused=self._replay is not None and self._replay.status == "playing"))
+        # Manual operator (backend started with --operator manual): the person drives the hand.
+        self.manual_speed = gui.add_slider("Hand speed [mm/s]", min=-10.0, max=10.0, step=0.5, initial_value=0.0,
+                                           visible=False, hint="intended hand velocity; + inserts, - retracts")
+        self.manual_stop = gui.add_button("Stop hand", visible=False)
+        self.manual_speed.on_update(lambda _event: self._set_hand_speed(self.manual_speed.value))
+        self.manual_stop.on_click(lambda _event: self._stop_hand())
         self.graph = ForceGraph(self.server)
         self.scene = NeedleScene(self.server)
         self.button.on_click(lambda _event: self._press())
@@ -77,6 +83,18 @@ class ConsoleApp:
             self.ack.content = f"**Press not recorded:** {exc}"
             return
         self.ack.content = press_ack_text(ack.press_id, ack.tip_depth_m, ack.loop_time_s, self._blinded)
+
+    def _set_hand_speed(self, speed_mm_s: float) -> None:
+        try:
+            self.client.set_operator_velocity(speed_mm_s * 1e-3)
+        except (ApiError, OSError, Exception) as exc:  # noqa: BLE001 - shown to the user, never swallowed
+            self.ack.content = f"**Hand speed not applied:** {exc}"
+
+    def _stop_hand(self) -> None:
+        if self.manual_speed.value != 0.0:
+            self.manual_speed.value = 0.0  # its on_update sends the stop
+        else:
+            self._set_hand_speed(0.0)
 
     def _set_replay(self, speed: float | None = None, paused: bool | None = None) -> None:
         cur = self._replay
@@ -132,6 +150,7 @@ class ConsoleApp:
                     self.ack.content = "No press yet in this session." if msg.active else "No press yet."
         elif isinstance(msg, HelloMsg):
             self.scene.configure(msg.tissue_thickness_m, msg.tip_to_shaft_m)
+            self.manual_speed.visible = self.manual_stop.visible = msg.operator_policy == "manual"
             self.replay_speed.visible = self.replay_pause.visible = msg.replay is not None
             if msg.replay is not None:
                 self._show_replay(msg.replay)

@@ -15,7 +15,7 @@ import httpx
 from pydantic import TypeAdapter
 from websockets.sync.client import connect
 
-from backend.api.schemas import PressAck, ReplayState, StreamMsg
+from backend.api.schemas import EventMsg, PressAck, ReplayState, StreamMsg
 
 _STREAM = TypeAdapter(StreamMsg)
 
@@ -61,6 +61,11 @@ class BackendClient:
         """POST /api/replay (replay runs only): omitted arguments stay as they are."""
         body = {k: v for k, v in (("speed", speed), ("paused", paused)) if v is not None}
         return ReplayState.model_validate(self._check(self._http.post("/api/replay", json=body)))
+
+    def set_operator_velocity(self, velocity_mps: float) -> EventMsg:
+        """POST /api/operator (manual operator runs only): the simulated hand's intended velocity."""
+        body = self._check(self._http.post("/api/operator", json={"velocity_mps": velocity_mps}))
+        return EventMsg.model_validate(body["event"])
 
     def state(self) -> dict:
         return self._check(self._http.get("/api/state"))

@@ -32,6 +32,7 @@ class RunningConsole:
     operator_token: str
     supervisor_token: str
     log_path: Path
+    data_dir: Path  # the server's recording folder (NEEDLE_CONSOLE_DATA), private to this server
 
     def headers(self, role: str = "operator") -> dict[str, str]:
         tok = self.operator_token if role == "operator" else self.supervisor_token
@@ -55,7 +56,7 @@ def start_console(tmp_path: Path, *extra: str) -> RunningConsole:
         stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO, start_new_session=True,
     )
     rc = RunningConsole(proc, f"http://127.0.0.1:{api_port}", f"http://127.0.0.1:{console_port}/",
-                        env["NEEDLE_CONSOLE_OPERATOR_TOKEN"], env["NEEDLE_CONSOLE_TOKEN"], log_path)
+                        env["NEEDLE_CONSOLE_OPERATOR_TOKEN"], env["NEEDLE_CONSOLE_TOKEN"], log_path, data_dir)
     deadline = time.monotonic() + 60.0
     while time.monotonic() < deadline:
         if proc.poll() is not None:

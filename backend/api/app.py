@@ -19,7 +19,7 @@ from fastapi.staticfiles import StaticFiles
 from backend import __version__
 from backend.api.auth import TokenTable
 from backend.api.deps import Runtime
-from backend.api.routes import commands, replay, samples, stream, system, trials
+from backend.api.routes import commands, manual, replay, samples, stream, system, trials
 from backend.api.stream import TelemetryHub
 from backend.config import Settings
 from backend.trials.manager import TrialManager
@@ -113,6 +113,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.include_router(commands.router)
     app.include_router(stream.router)
     app.include_router(samples.router)
+    app.include_router(manual.router)
     app.include_router(trials.router)
     app.include_router(replay.router)
     static_dir = Path(settings.api.static_dir) if settings.api.static_dir else DEFAULT_STATIC

@@ -140,6 +140,7 @@ class HelloMsg(_Model):
     stroke_m: float
     tip_to_shaft_m: float
     replay: ReplayState | None = Field(None, description="set when the backend replays a recording (no actuator)")
+    operator_policy: str = Field("cycle", description="simulated operator policy; `manual` takes POST /api/operator")
 
 
 class ConditionModel(_Model):
@@ -243,6 +244,12 @@ class SampleRange(_Model):
     seq: list[int]
     t_s: list[float]
     channels: dict[str, list[float]]
+
+
+class OperatorRequest(_Model):
+    """POST /api/operator: the manual operator's intended hand velocity (+ = insertion)."""
+
+    velocity_mps: float = Field(ge=-0.010, le=0.010, allow_inf_nan=False, description="m/s, within +-10 mm/s")
 
 
 class ErrorBody(_Model):

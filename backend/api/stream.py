@@ -87,6 +87,9 @@ def event_msg(row: np.void) -> EventMsg:
     elif kind == EventKind.LOOP_STARTED:
         label = "loop-started"
         message = "control loop started"
+    elif kind == EventKind.OPERATOR:
+        label = "manual-velocity"
+        message = f"manual operator: intended speed {float(row['value']) * 1e3:.2f} mm/s"
     elif kind == EventKind.REPLAY:
         label = REPLAY_LABELS[ReplayStatus(code)]
         message = (f"replay ended at loop time {float(row['t_s']):.3f} s: holding the last sample"

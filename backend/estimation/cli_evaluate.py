@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -247,7 +246,7 @@ def random_settings(seed: int, run: int) -> Settings:
 def detector_run(seed: int, run: int) -> dict[str, tuple[int, int, int, list[float]]]:
     """One randomised run: per kind (truth events, true positives, false positives, latencies ms)."""
     s = random_settings(seed, run)
-    op, mem = s.operator, s.tissue.membranes[0]
+    op = s.operator
     slow = 2.0 if op.policy == "move-pause-move" else 1.0  # it spends about half its time paused
     seconds = slow * (op.target_pos_m - op.start_pos_m) / op.speed_mps + 1.0
     rows, events, _ = simulate(s, seconds, stop_after_rupture_s=DETECTOR_AFTER_RUPTURE_S)

@@ -26,6 +26,7 @@ class PhaseConfig:
     # down at most this fast, so only a fall faster than it (e.g. 0.3 N in < 60 ms) is a rupture,
     # however long the force plateaued before it (a hand-held needle stalls while tenting).
     puncture_release_n_per_s: float = 5.0
+    backoff_dwell_s: float = 0.1  # membrane contact ends only after this long back at the cutting level
     baseline_tau_s: float = 3.0
     smooth_tau_s: float = 0.002
     post_hold_s: float = 0.5
@@ -104,15 +105,24 @@ class PhaseTracker:
             if tip > self.baseline + c.membrane_rise_n:
                 ph = Phase.MEMBRANE_CONTACT
                 self.peak = tip
+                self.hold_s = 0.0
                 self.evidence = (tip - self.baseline) / c.membrane_rise_n
         elif ph == Phase.MEMBRANE_CONTACT:
             if tip > self.peak:
                 self.peak = tip
-            drop = c.puncture_drop_fraction * (self.peak - self.baseline)
+            # At least the contact threshold: a needle stick-slipping against the membrane makes the
+            # tip force oscillate by ~0.1 N peak to peak (simulated plant under admittance control).
+            drop = max(c.puncture_drop_fraction * (self.peak - self.baseline), c.membrane_rise_n)
             if tip < env - drop:  # a fast fall: the membrane tore
                 ph = Phase.POST_PUNCTURE
-            elif tip < self.peak - drop and env - tip < 0.25 * drop:
-                ph = Phase.II  # fell as far, but slowly (the tip force follows its envelope): backed off
+            elif tip < self.baseline + 0.5 * c.membrane_rise_n and env - tip < 0.25 * drop:
+                # Slowly back to the cutting level (the force follows its envelope) and staying
+                # there longer than a stick-slip cycle: the needle backed off.
+                self.hold_s += dt_s
+                if self.hold_s >= c.backoff_dwell_s:
+                    ph = Phase.II
+            else:
+                self.hold_s = 0.0
             if ph != Phase.MEMBRANE_CONTACT:
                 self.evidence = (self.peak - self.baseline) / c.membrane_rise_n
                 self.hold_s = 0.0

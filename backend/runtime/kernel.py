@@ -28,6 +28,7 @@ MODE_VALUES = frozenset(int(m) for m in FeedbackMode)
 CMD_ESTOP = "estop"
 CMD_ACK = "ack"
 CMD_ALARM = "alarm"  # value_a = AlarmCode raised outside the loop (recorder faults) -> safe state
+CMD_OPERATOR = "operator"  # value_a = intended hand velocity (m/s) for the manual operator policy
 
 
 class Kernel:
@@ -155,5 +156,21 @@ class Kernel:
             # Latched like any alarm; the event answers the command even if one is already latched.
             self.safety.trip(code)
             self.emit(EventKind.ALARM, code, ALARM_PRIORITY.get(code, 3), cmd_id)
+        elif kind == CMD_OPERATOR:
+            # The simulated person's hand, not the actuator: the safety supervisor still limits
+            # what the motor does, whatever the hand intends.
+            vel = float(value_a)
+            set_velocity = getattr(self.plant, "set_operator_velocity", None)
+            if not (math.isfinite(vel) and abs(vel) <= 0.010):
+                self.emit(EventKind.REJECTED, RejectReason.INVALID_VALUE, 0.0, cmd_id)
+                return
+            try:
+                if set_velocity is None:
+                    raise ValueError("plant has no operator")
+                set_velocity(vel)
+            except ValueError:
+                self.emit(EventKind.REJECTED, RejectReason.NOT_MANUAL, 0.0, cmd_id)
+                return
+            self.emit(EventKind.OPERATOR, 0, vel, cmd_id)
         else:
             self.emit(EventKind.REJECTED, RejectReason.UNKNOWN_COMMAND, 0.0, cmd_id)

@@ -23,7 +23,7 @@ from backend.plant import make_plant
 from backend.plant.replay import ReplayEnd, ReplayPlant
 from backend.runtime.kernel import Kernel
 from backend.runtime.pacing import Pacer, PacingError
-from backend.runtime.ring import Stat, Telemetry
+from backend.runtime.ring import Ring, Stat, Telemetry
 from backend.types import EventKind, LoopStats, RejectReason, ReplayStatus
 
 CMD_STOP = "stop"
@@ -82,10 +82,35 @@ def _raise_priority() -> str:
     return msg
 
 
+WARM_UP_STEPS = 20
+
+
+def _warm_up(settings: Settings) -> None:
+    """Run a throwaway kernel for a few steps (private rings, own plant) so every compiled
+    function is compiled, or loaded from numba's cache, before the clock starts and before the
+    process gets real-time priority: a first-call compile inside the loop would stall it for
+    seconds (and, at SCHED_FIFO, hog a core while doing so)."""
+    from backend.types import EVENT_DTYPE, SAMPLE_DTYPE
+
+    n = WARM_UP_STEPS + 1
+    samples = Ring(memoryview(bytearray(Ring.nbytes(SAMPLE_DTYPE, 4096))), 0, SAMPLE_DTYPE, 4096)
+    events = Ring(memoryview(bytearray(Ring.nbytes(EVENT_DTYPE, 256))), 0, EVENT_DTYPE, 256)
+    plant = make_plant(settings.plant, settings)
+    try:
+        kernel = Kernel(settings, plant, samples, events)
+        for _ in range(n):
+            kernel.step()
+    except ReplayEnd:
+        pass
+    finally:
+        plant.close()
+
+
 def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp.Event") -> None:
     """Entry point of the loop process (spawned)."""
     # The parent owns shutdown: Ctrl-C in a terminal reaches the whole process group.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _warm_up(settings)
     _raise_priority()
     cfg = settings.loop
     tele = Telemetry.attach(shm_name, cfg.ring_samples, cfg.ring_events)

@@ -56,7 +56,10 @@ def test_full_store_answers_503_raises_alarm_and_keeps_what_was_acknowledged(tmp
                 break
             wait.wait(0.02)
         assert state["safety"]["state"] in ("stopping", "safe")
-        assert state["safety"]["alarm"] == "RECORDER_FAULT"
+        # The recorder's alarm was raised (on a loaded machine a loop-overrun alarm may have
+        # latched first; the supervisor reports the first alarm, the stream has every one).
+        alarms = client.get("/api/events", params={"kind": "alarm"}, headers=op).json()
+        assert "RECORDER_FAULT" in {a["label"] for a in alarms}, alarms
         with pytest.raises(Exception, match="refused"):
             rec.open_recording("session-x", 0)
         n_ok = statuses.count(200) + 1

@@ -101,9 +101,16 @@ def test_press_without_token_is_401_and_changes_nothing(running):
 
 
 def test_stream_rejects_missing_token(running):
-    with pytest.raises(Exception):
-        with connect(running.api_url.replace("http", "ws") + "/api/stream", open_timeout=5.0) as ws:
-            ws.recv(timeout=3.0)
+    from websockets.exceptions import InvalidStatus
+
+    base = running.api_url.replace("http", "ws") + "/api/stream"
+    for url in (base, base + "?token=wrong"):
+        with pytest.raises(InvalidStatus) as err:  # closed before accept: the handshake is refused
+            with connect(url, open_timeout=5.0) as ws:
+                ws.recv(timeout=3.0)
+        assert err.value.response.status_code == 403
+    log = running.log()
+    assert "UnboundLocalError" not in log and "Traceback" not in log, log[-2000:]
 
 
 def test_control_validation_and_roles(running):
@@ -126,8 +133,21 @@ def test_control_validation_and_roles(running):
     assert r.status_code == 200
 
 
+def _clear_earlier_alarm(rc) -> None:
+    """Precondition: no alarm latched by something before this test (on a loaded machine the
+    shared server may have latched a loop overrun); acknowledge it once it is safe."""
+    deadline = time.monotonic() + 5.0
+    while _state(rc)["safety"]["state"] == "stopping" and time.monotonic() < deadline:
+        time.sleep(0.1)
+    if _state(rc)["safety"]["state"] == "safe":
+        r = httpx.post(rc.api_url + "/api/reset", headers=rc.headers("supervisor"), timeout=3.0)
+        assert r.status_code == 200, r.text
+    assert _state(rc)["safety"]["state"] == "normal"
+
+
 def test_estop_latches_until_acknowledged(running):
     sup = running.headers("supervisor")
+    _clear_earlier_alarm(running)
     r = httpx.post(running.api_url + "/api/estop", headers=running.headers(), timeout=3.0)
     assert r.status_code == 200
     deadline = time.monotonic() + 5.0

@@ -19,14 +19,9 @@ pytestmark = pytest.mark.integration
 
 @pytest.fixture(scope="module")
 def rc(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("trials")
-    mp = pytest.MonkeyPatch()
-    mp.setenv("NEEDLE_CONSOLE_DATA", str(tmp / "data"))  # a store of this test's own
-    rc = start_console(tmp)
-    rc.data_dir = tmp / "data"
+    rc = start_console(tmp_path_factory.mktemp("trials"))  # a store of this test's own: rc.data_dir
     yield rc
     stop_console(rc)
-    mp.undo()
 
 
 def _post(rc, path, role="supervisor", **kw):

@@ -79,6 +79,8 @@ def test_slow_fall_is_backing_off_not_a_puncture():
     _tent_to(tr, 0.45)
     seen = [tr.update(0.45 - 0.3 * i / 2500, 0.3, DT, -0.001) for i in range(2500)]  # 0.6 N/s fall
     assert Phase.POST_PUNCTURE not in seen
+    seen = _feed(tr, 0.15, 0.3, 0.2, -0.001)  # back at the cutting level, longer than backoff_dwell_s
+    assert Phase.POST_PUNCTURE not in seen
     assert seen[-1] == Phase.II
 
 
@@ -88,3 +90,13 @@ def test_pause_does_not_drag_the_baseline_into_a_false_membrane_contact():
     _feed(tr, 0.15, 0.3, 2.0, 0.002)
     assert _feed(tr, 0.0, 0.3, 5.0, 0.0)[-1] == Phase.II  # paused: cutting stops, friction holds
     assert Phase.MEMBRANE_CONTACT not in _feed(tr, 0.15, 0.3, 1.0, 0.002)  # resumes
+
+
+def test_stick_slip_against_the_membrane_neither_leaves_contact_nor_punctures():
+    # 30 Hz, 0.1 N peak-to-peak oscillation of the tip force while tenting (seen in the simulated plant).
+    import math
+
+    tr = PhaseTracker()
+    _tent_to(tr, 0.30)
+    seen = [tr.update(0.30 + 0.05 * math.sin(2 * math.pi * 30 * i * DT), 0.3, DT, 0.0003) for i in range(10_000)]
+    assert set(seen) == {Phase.MEMBRANE_CONTACT}

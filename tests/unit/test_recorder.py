@@ -13,7 +13,7 @@ from backend.config import RecordingConfig, Settings
 from backend.recording.mcap_io import read_recording
 from backend.recording.recorder import Recorder, RecorderFault
 from backend.runtime.ring import Telemetry
-from backend.types import EVENT_DTYPE, SAMPLE_DTYPE, AlarmCode, EventKind
+from backend.types import SAMPLE_DTYPE, AlarmCode, EventKind
 from tests import faultfs
 
 CAP = 8192

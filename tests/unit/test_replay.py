@@ -7,7 +7,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-from backend.config import OperatorConfig
 from backend.plant import make_plant
 from backend.plant.base import Plant, PlantError
 from backend.plant.replay import ReplayEnd, ReplayPlant

@@ -30,6 +30,7 @@ async def stream(ws: WebSocket) -> None:
         frame_rate_hz=s.api.frame_rate_hz, channels=list(DISPLAY_CHANNELS),
         tissue_surface_pos_m=s.tissue.surface_pos_m, tissue_thickness_m=s.tissue.thickness_m,
         stroke_m=s.device.stroke_m, tip_to_shaft_m=s.device.tip_to_shaft_m, replay=replay_state(rt),
+        operator_policy=s.operator.policy,
     )
     client = StreamClient(role=role.value)
     rt.hub.clients.add(client)
@@ -40,9 +41,9 @@ async def stream(ws: WebSocket) -> None:
         for ev in [e for e in rt.hub.recent_events
                    if role.value != "operator" or operator_may_see(e, blinded)][-BACKFILL_EVENTS:]:
             await ws.send_text(ev.model_dump_json())
-        status = getattr(ws.app.state, "trial_status", None)
-        if status is not None:  # the current trial banner, role-filtered
-            msg = status(role.value)
+        trial_status = getattr(ws.app.state, "trial_status", None)
+        if trial_status is not None:  # the current trial banner, role-filtered
+            msg = trial_status(role.value)
             if msg is not None:
                 await ws.send_text(msg.model_dump_json())
         while True:

@@ -1,0 +1,62 @@
+"""The viser console's replay controls: shown only when the hello says replay, they drive POST /api/replay."""
+
+from __future__ import annotations
+
+import socket
+
+import pytest
+
+from backend.api.schemas import EventMsg, HelloMsg, ReplayState
+from console.app import ConsoleApp, replay_text
+
+HELLO = dict(version="t", role="operator", dt_s=2e-4, bucket_samples=25, frame_rate_hz=30.0, channels=[],
+             tissue_surface_pos_m=0.02, tissue_thickness_m=0.06, stroke_m=0.13, tip_to_shaft_m=0.005)
+STATE = ReplayState(file="/data/run-3.mcap", status="playing", speed=1.0, loop_time_s=2.0)
+
+
+class FakeClient:
+    def __init__(self) -> None:
+        self.calls: list[tuple[float | None, bool | None]] = []
+
+    def replay(self, speed=None, paused=None) -> ReplayState:
+        self.calls.append((speed, paused))
+        return STATE.model_copy(update={"speed": speed or STATE.speed,
+                                        "status": "paused" if paused else "playing"})
+
+
+@pytest.fixture
+def app():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    a = ConsoleApp(FakeClient(), "127.0.0.1", port)
+    yield a
+    a.server.stop()
+
+
+def test_controls_hidden_on_a_live_backend(app):
+    app._on_message(HelloMsg(**HELLO))
+    assert not app.replay_speed.visible and not app.replay_pause.visible
+    app._set_replay(speed=2.0)
+    assert app.client.calls == []  # never sent to a live plant
+
+
+def test_controls_follow_the_replay_and_send_commands(app):
+    app._on_message(HelloMsg(**HELLO, replay=STATE))
+    assert app.replay_speed.visible and app.replay_pause.visible
+    app._set_replay(speed=4.0)
+    assert app.client.calls == [(4.0, None)] and app.replay_speed.value == "x4"
+    app._set_replay(speed=4.0)  # the dropdown echoing the backend's own value sends nothing
+    assert len(app.client.calls) == 1
+    app._set_replay(paused=True)
+    assert app.client.calls[-1] == (None, True) and app.replay_pause.label == "Resume replay"
+    end = EventMsg(seq=9, kind="replay", label="ended", t_s=10.0, sample_seq=50000, pos_m=0.0, tip_depth_m=0.0,
+                   value=4.0, message="replay ended at loop time 10.000 s: holding the last sample")
+    app._on_message(end)
+    assert app.replay_pause.disabled
+    assert "ended: holding the last sample" in replay_text(app._replay)
+
+
+def test_banner_says_recorded_data_no_device():
+    text = replay_text(STATE.model_copy(update={"speed": 0.25}))
+    assert "run-3.mcap" in text and "x0.25" in text and "no device is driven" in text
