@@ -73,17 +73,18 @@ def start_console(tmp_path: Path, *extra: str) -> RunningConsole:
     raise RuntimeError(f"needle-console did not become healthy:\n{rc.log()}")
 
 
-def stop_console(rc: RunningConsole, timeout_s: float = 5.0) -> float:
-    """SIGINT the whole process group (as Ctrl-C would); returns seconds until all exited."""
-    t0 = time.monotonic()
+def stop_console(rc: RunningConsole, timeout_s: float = 5.0) -> bool:
+    """SIGINT the whole process group (as Ctrl-C would). Returns True if it exited by itself
+    within `timeout_s`, False if it had to be SIGKILLed."""
     if rc.proc.poll() is None:
         os.killpg(rc.proc.pid, signal.SIGINT)
     try:
         rc.proc.wait(timeout_s)
+        return True
     except subprocess.TimeoutExpired:
         os.killpg(rc.proc.pid, signal.SIGKILL)
         rc.proc.wait()
-    return time.monotonic() - t0
+        return False
 
 
 @pytest.fixture(scope="session")

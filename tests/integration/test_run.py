@@ -195,8 +195,8 @@ def test_ctrl_c_stops_every_process(tmp_path):
     rc = start_console(tmp_path)
     children = psutil.Process(rc.proc.pid).children(recursive=True)
     assert len(children) >= 2  # console + loop process
-    stop_console(rc, timeout_s=2.0)
-    assert rc.proc.returncode is not None
+    assert stop_console(rc, timeout_s=2.0), "needle-console did not exit within 2 s of Ctrl-C"
+    assert rc.proc.returncode == 0
     gone, alive = psutil.wait_procs(children, timeout=0.5)
     alive = [p for p in alive if p.status() != psutil.STATUS_ZOMBIE]
     assert not alive, alive
