@@ -11,13 +11,14 @@ best of 5 after a warm-up call, wall and CPU time. Live: median cost of one
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.common import write_result  # noqa: E402
 from backend.estimation.detectors import InsertionDetector
 from backend.estimation.friction import VARIANTS, EstimatorConfig, FrictionEstimator, estimate_offline
 from backend.types import Phase
@@ -75,9 +76,7 @@ def main() -> int:
     result["step_us_median"] = float(np.median(per_call))
     result["step_us_p99"] = float(np.percentile(per_call, 99))
     result["note"] = "step = InsertionDetector.update + FrictionEstimator.step, pure Python, median over 100-call batches"
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(result, indent=2))
-    print(json.dumps(result, indent=2))
+    write_result(args.json, result)
     return 0
 
 

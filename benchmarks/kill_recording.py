@@ -25,7 +25,6 @@ import os
 import random
 import shutil
 import signal
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -44,15 +43,10 @@ sys.path.insert(0, str(REPO))
 from backend.recording.mcap_io import RecordingFormatError, read_recording  # noqa: E402
 from backend.recording.store import STORE_FILE  # noqa: E402
 from backend.runtime.ring import N_STATS  # noqa: E402
+from benchmarks.common import free_port, wait_healthy  # noqa: E402
 
 DT_MS = 0.2
 MAX_ROUND_S = 120.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def group_semaphores(pgid: int) -> set[str]:
@@ -123,16 +117,10 @@ def one_round(cli: Path, data_dir: Path, hold_s: float, log: Path) -> dict:
     errors: list[str] = []
     stop = threading.Event()
     try:
-        deadline = time.monotonic() + 60.0
-        while True:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"backend did not start (exit {proc.poll()}); see {log}")
-            try:
-                if httpx.get(base + "/api/health", timeout=1.0).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
+        try:
+            wait_healthy(base, proc)
+        except RuntimeError as exc:
+            raise RuntimeError(f"{exc}; see {log}") from None
         with sqlite3.connect(data_dir / STORE_FILE) as db:
             run_id, shm_name = db.execute("SELECT id, shm_name FROM runs ORDER BY id DESC LIMIT 1").fetchone()
         t = threading.Thread(target=_presser, args=(base, {"Authorization": f"Bearer {tok}-op"},

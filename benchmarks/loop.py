@@ -17,7 +17,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -29,11 +28,8 @@ from pathlib import Path
 import httpx
 from websockets.sync.client import connect
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.common import free_port, wait_healthy, write_result  # noqa: E402
 
 
 def percentile(values: list[float], q: float) -> float | None:
@@ -120,14 +116,7 @@ def main() -> int:
     base = f"http://127.0.0.1:{port}"
     headers = {"Authorization": f"Bearer {tok}"}
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(base + "/api/health", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
+        wait_healthy(base, proc)
         time.sleep(2.0)  # past the start-up transient
         idle = summarise(*snapshots(base, headers, args.seconds))
 
@@ -172,9 +161,7 @@ def main() -> int:
         "ws_frame_gaps": sum(r.gaps for r in readers),
         "note": "lag_ms_p99 = worst 2-s window of the phase; latency is an upper bound (from due time)",
     }
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(result, indent=2))
-    print(json.dumps(result, indent=2))
+    write_result(args.json, result)
     return 0
 
 

@@ -20,11 +20,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.common import write_result  # noqa: E402
 from backend.config import Settings
 from backend.plant.presets import with_membranes
 from backend.plant.sim import SimPlant
@@ -93,9 +94,7 @@ def main() -> int:
         "kernel_realtime_factor": kernel_s / t_kernel,
         "kernel_step_us": 1e6 * t_kernel / (kernel_s / dt),
     }
-    Path(args.json).write_text(json.dumps(result, indent=2))
-    json.dump(result, sys.stdout, indent=2)
-    print()
+    write_result(args.json, result)
     return 0
 
 
