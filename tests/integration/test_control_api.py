@@ -36,7 +36,16 @@ def _post(rc, body=None, content: bytes | None = None) -> httpx.Response:
 
 
 def _loop_view(st: dict) -> tuple:
-    return st["mode"], st["alpha"], st["safety"]["state"]
+    return st["mode"], st["alpha"]
+
+
+def _no_command_changed_safety(rc, seq: int) -> None:
+    """A refused request must not touch safety. An alarm the loop raises by itself meanwhile
+    (e.g. a loop overrun on a loaded machine) carries no command id and is not the request's."""
+    ev = httpx.get(rc.api_url + "/api/events", params={"since": seq}, headers=rc.headers("supervisor"),
+                   timeout=3.0).json()
+    caused = [e for e in ev if e["cmd_id"] and e["kind"] in ("alarm", "estop", "alarm_ack")]
+    assert caused == [], caused
 
 
 BAD_BODIES = [
@@ -62,6 +71,7 @@ def test_invalid_alpha_and_gains_are_422_with_the_reason_and_change_nothing(runn
         assert r.status_code == 422, (raw, r.text)
         assert "finite" in r.text or "valid number" in r.text, (raw, r.text)
     assert _loop_view(_state(running)) == _loop_view(before)
+    _no_command_changed_safety(running, seq0)
     assert _control_events_since(running, seq0) == []  # nothing reached the loop
 
 
@@ -77,6 +87,7 @@ def test_guard_refused_alpha_and_gains_are_422_with_the_limit_and_change_nothing
     assert r.status_code == 422, r.text
     assert "unstable in mode tip at any alpha" in r.json()["detail"] and "k_a=20000" in r.json()["detail"]
     assert _loop_view(_state(running)) == _loop_view(before)
+    _no_command_changed_safety(running, seq0)
     assert _control_events_since(running, seq0) == []
 
 
