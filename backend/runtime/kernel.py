@@ -50,8 +50,6 @@ class Kernel:
         self.event_seq = events.head
         self.reading = plant.reset(seed=settings.loop.seed)
         self.ctrl.reset(self.reading.pos_m)
-        # A conventional needle's base sensor reads the total force; a coaxial one gives tip + shaft.
-        self._has_total = hasattr(self.reading, "total_force_n")
         self.phase = self.detector.phase
         self.presses = 0
 
@@ -82,8 +80,8 @@ class Kernel:
         ev = det.update(r.tip_force_n, r.shaft_force_n, r.vel_mps, dt)
         ph = det.phase
         est = self.estimator
-        est_f = est.step(r.total_force_n if self._has_total else r.tip_force_n + r.shaft_force_n,
-                         r.tip_depth_m, ph)
+        # The estimator sees only what a conventional needle's base sensor reads: the total force.
+        est_f = est.step(r.total_force_n, r.tip_depth_m, ph)
         self.n += 1
         if det.changed:
             self.phase = ph
