@@ -41,10 +41,13 @@ test: install-test chromium lint
 	$(PY) -m pytest $(ARGS)
 
 # Each benchmark writes JSON; kill_recording.py (about 20 min for 100 kills) is run by hand.
-bench: install-test
+bench: install-test chromium
 	$(PY) benchmarks/loop.py --json benchmarks/results/loop.json
+	$(PY) benchmarks/page_latency.py --json benchmarks/results/page_latency.json
 	$(PY) benchmarks/plant.py --json benchmarks/results/plant.json
 	$(PY) benchmarks/estimator.py --json benchmarks/results/estimator.json
+	$(PY) benchmarks/study.py --json benchmarks/results/study.json
+	$(PY) benchmarks/control.py --json benchmarks/results/control.json
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis

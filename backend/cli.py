@@ -139,7 +139,8 @@ def cmd_console(args: argparse.Namespace) -> int:
 # Subcommands owned by other packages: each module exposes `register(subparsers)` and adds
 # its own parser(s) with `set_defaults(func=...)`. `evaluate` is a group: modules in
 # EVALUATE_MODULES add sub-subcommands to it (evaluate alpha / estimator / detector ...).
-COMMAND_MODULES: tuple[str, ...] = ("backend.trials.cli", "backend.recording.cli", "backend.plant.simulate")
+COMMAND_MODULES: tuple[str, ...] = ("backend.trials.cli", "backend.recording.cli", "backend.plant.simulate",
+                                     "backend.trials.study")
 EVALUATE_MODULES: tuple[str, ...] = ("backend.estimation.cli_evaluate", "backend.control.cli_evaluate")
 
 

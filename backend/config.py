@@ -256,7 +256,7 @@ class HandConfig:
         _require(self.damping_n_s_per_m >= 0.0, "hand.damping_n_s_per_m", "must be >= 0")
 
 
-OPERATOR_POLICIES = ("cycle", "constant", "move-pause-move", "stop-after-puncture", "manual", "stage")
+OPERATOR_POLICIES = ("cycle", "constant", "move-pause-move", "stop-after-puncture", "manual", "stage", "virtual")
 
 
 @dataclass(frozen=True, slots=True)
@@ -266,7 +266,8 @@ class OperatorConfig:
     Hand policies give the intended hand trajectory the hand model tracks: `cycle` (live
     demo: advance, pause, retract, repeat), `constant`, `move-pause-move` (seed 001:
     "repeated nearly constant velocity movements"), `stop-after-puncture` (stops and holds
-    `reaction_s` after feeling the hand jump forward at a puncture), `manual` (velocity set live).
+    `reaction_s` after feeling the hand jump forward at a puncture), `manual` (velocity set live),
+    `virtual` (a study participant that perceives the felt force and presses "membrane detected").
     `stage`: seed 000's motorised stage moves the carriage at `speed_mps` for `travel_m`;
     no hand, the actuator command is not applied.
     """
@@ -283,6 +284,10 @@ class OperatorConfig:
     puncture_surge_s: float = 0.010  # ... over this low-pass time
     stop_after_punctures: int = 1  # stop at the first felt one (a brain phantom's surface gives no jump)
     travel_m: float = 0.040  # stage: seed 000 drives 40 mm, then stops
+    # virtual: a study participant (backend/plant/virtual_operator.py VirtualOperatorConfig; None = the
+    # default person) and the seed of the trial's random draws (reaction times, moves, pauses).
+    virtual: object = None
+    virtual_seed: int = 0
 
     def validate(self) -> None:
         _require(self.policy in OPERATOR_POLICIES, "operator.policy", f"must be one of {', '.join(OPERATOR_POLICIES)}")
@@ -295,6 +300,14 @@ class OperatorConfig:
         _require(self.puncture_surge_mps > 0.0, "operator.puncture_surge_mps", "must be > 0")
         _require(self.puncture_surge_s > 0.0, "operator.puncture_surge_s", "must be > 0")
         _require(self.travel_m > 0.0, "operator.travel_m", "must be > 0")
+        _require(isinstance(self.virtual_seed, int) and self.virtual_seed >= 0, "operator.virtual_seed",
+                 "must be an integer >= 0")
+        if self.virtual is not None:
+            from backend.plant.virtual_operator import VirtualOperatorConfig
+
+            _require(isinstance(self.virtual, VirtualOperatorConfig), "operator.virtual",
+                     "must be a VirtualOperatorConfig")
+            self.virtual.validate()
         _require(isinstance(self.stop_after_punctures, int) and self.stop_after_punctures >= 1,
                  "operator.stop_after_punctures", "must be an integer >= 1")
 
@@ -366,7 +379,7 @@ class SafetyConfig:
 
 @dataclass(frozen=True, slots=True)
 class LoopConfig:
-    """Real-time loop: fixed step, catch-up pacing, ring sizes."""
+    """Real-time loop: fixed step, catch-up pacing, ring sizes, real-time placement."""
 
     rate_hz: float = 5000.0
     wake_period_s: float = 0.001
@@ -374,6 +387,13 @@ class LoopConfig:
     ring_events: int = 4096
     stats_window_steps: int = 10000
     seed: int = 1
+    # Under SCHED_FIFO only: sleep until this long before a wake, then spin (0 = sleep only).
+    spin_s: float = 0.0001
+    # Pin the loop to this one of the CPUs it may use (os.sched_getaffinity order; -1 = the last;
+    # None = not pinned, so the scheduler may move it to a free CPU, e.g. when several loops share a machine).
+    cpu: int | None = -1
+    # Debug: the loop rewrites this JSON (wake-gap histograms, worst stalls) every second ("" = off).
+    trace_path: str = ""
 
     @property
     def dt_s(self) -> float:
@@ -382,6 +402,8 @@ class LoopConfig:
     def validate(self) -> None:
         _require(100.0 <= self.rate_hz <= 20000.0, "loop.rate_hz", "must be in [100, 20000]")
         _require(self.ring_samples >= 4096, "loop.ring_samples", "must be >= 4096")
+        _require(0.0 < self.wake_period_s <= 0.01, "loop.wake_period_s", "must be in (0, 0.01] s")
+        _require(0.0 <= self.spin_s < self.wake_period_s, "loop.spin_s", "must be in [0, wake_period_s)")
 
 
 @dataclass(frozen=True, slots=True)
@@ -502,8 +524,15 @@ class Settings:
             supervisor_token=sup or secrets.token_urlsafe(24),
             operator_token=env.get("NEEDLE_CONSOLE_OPERATOR_TOKEN", "") or secrets.token_urlsafe(24),
         )
+        if "NEEDLE_CONSOLE_FRAME_RATE_HZ" in env:
+            api = dataclasses.replace(api, frame_rate_hz=float(env["NEEDLE_CONSOLE_FRAME_RATE_HZ"]))
+        loop = LoopConfig(trace_path=env.get("NEEDLE_CONSOLE_LOOP_TRACE", ""))
+        for var, name, kind in (("NEEDLE_CONSOLE_LOOP_SPIN_S", "spin_s", float),
+                                ("NEEDLE_CONSOLE_LOOP_CPU", "cpu", lambda v: None if v.lower() == "none" else int(v))):
+            if var in env:
+                loop = dataclasses.replace(loop, **{name: kind(env[var])})
         recording = RecordingConfig(data_dir=env.get("NEEDLE_CONSOLE_DATA", ""))
-        base = cls(api=api, recording=recording, plant=plant or env.get("NEEDLE_CONSOLE_PLANT", "sim"))
+        base = cls(api=api, loop=loop, recording=recording, plant=plant or env.get("NEEDLE_CONSOLE_PLANT", "sim"))
         preset = preset or env.get("NEEDLE_CONSOLE_PRESET") or None
         if preset is not None or tissue_file is not None:
             from backend.plant.presets import apply_preset  # plant imports config: import here

@@ -92,6 +92,7 @@ class EventKind(IntEnum):
     EXIT = 12  # tip left the far side (seed 000 phase III)
     REPLAY = 13  # replay pacing changed or the recording ended; code = ReplayStatus, value = speed
     OPERATOR = 14  # manual operator: intended hand velocity applied; value = velocity (m/s)
+    PHANTOM = 15  # simulated phantom's membrane changed (trial condition); value = membrane depth (m)
 
 
 class ReplayStatus(IntEnum):
@@ -190,6 +191,60 @@ class Reading:
         self.link_ok = True
 
 
+# The same reading as a flat float64 array (shape (N_RD,)), for the compiled kernels
+# (backend/_jit.py): index constants mirror Reading's slots; ints (seq, layer, ...) and
+# link_ok (1.0/0.0) are stored as floats.
+RD_SEQ, RD_T, RD_POS, RD_VEL, RD_DEPTH = 0, 1, 2, 3, 4
+RD_TIP, RD_SHAFT, RD_HAND, RD_ACT, RD_APPLIED = 5, 6, 7, 8, 9
+RD_TRUE_TIP, RD_TRUE_FRICTION, RD_TRUE_LAYER, RD_TRUE_MEMBRANE = 10, 11, 12, 13
+RD_TOTAL, RD_TRUE_PUNCTURES, RD_LINK_OK = 14, 15, 16
+N_RD = 17
+
+
+def reading_to_rd(r: Reading, rd: np.ndarray) -> np.ndarray:
+    """Copy a Reading into the flat array `rd` (shape (N_RD,)) and return it."""
+    rd[RD_SEQ] = r.seq
+    rd[RD_T] = r.t_s
+    rd[RD_POS] = r.pos_m
+    rd[RD_VEL] = r.vel_mps
+    rd[RD_DEPTH] = r.tip_depth_m
+    rd[RD_TIP] = r.tip_force_n
+    rd[RD_SHAFT] = r.shaft_force_n
+    rd[RD_HAND] = r.hand_force_n
+    rd[RD_ACT] = r.actuator_force_n
+    rd[RD_APPLIED] = r.applied_force_n
+    rd[RD_TRUE_TIP] = r.true_tip_force_n
+    rd[RD_TRUE_FRICTION] = r.true_friction_n
+    rd[RD_TRUE_LAYER] = r.true_layer
+    rd[RD_TRUE_MEMBRANE] = r.true_membrane_state
+    rd[RD_TOTAL] = r.total_force_n
+    rd[RD_TRUE_PUNCTURES] = r.true_punctures
+    rd[RD_LINK_OK] = 1.0 if r.link_ok else 0.0
+    return rd
+
+
+def rd_to_reading(rd: np.ndarray, r: Reading) -> Reading:
+    """Copy the flat array `rd` back into the Reading `r` (in place) and return it."""
+    r.seq = int(rd[RD_SEQ])
+    r.t_s = float(rd[RD_T])
+    r.pos_m = float(rd[RD_POS])
+    r.vel_mps = float(rd[RD_VEL])
+    r.tip_depth_m = float(rd[RD_DEPTH])
+    r.tip_force_n = float(rd[RD_TIP])
+    r.shaft_force_n = float(rd[RD_SHAFT])
+    r.hand_force_n = float(rd[RD_HAND])
+    r.actuator_force_n = float(rd[RD_ACT])
+    r.applied_force_n = float(rd[RD_APPLIED])
+    r.true_tip_force_n = float(rd[RD_TRUE_TIP])
+    r.true_friction_n = float(rd[RD_TRUE_FRICTION])
+    r.true_layer = int(rd[RD_TRUE_LAYER])
+    r.true_membrane_state = int(rd[RD_TRUE_MEMBRANE])
+    r.total_force_n = float(rd[RD_TOTAL])
+    r.true_punctures = int(rd[RD_TRUE_PUNCTURES])
+    r.link_ok = bool(rd[RD_LINK_OK] != 0.0)
+    return r
+
+
 class Command:
     """Actuator command for one step: force along the needle axis (N, + = insertion)."""
 
@@ -229,6 +284,7 @@ SAMPLE_FIELDS: tuple[tuple[str, str], ...] = (
     ("est_friction_error_n", "<f8"),  # est - measured shaft force (coaxial needle); tip error is its negative
     # Base-sensor total force the estimator reads: recorded so a replay feeds it the same input.
     ("total_force_n", "<f8"),
+    ("true_punctures", "<i4"),  # truth: fronts (surface, membranes) ruptured so far in this insertion
 )
 SAMPLE_DTYPE = np.dtype(list(SAMPLE_FIELDS))
 
@@ -262,6 +318,7 @@ class RejectReason(IntEnum):
     INVALID_VALUE = 5
     UNSTABLE = 6  # refused by the stability guard (backend/control/stability.py); event value = alpha limit
     NOT_MANUAL = 7  # an operator velocity for a plant whose operator policy is not `manual`
+    NOT_SIMULATED = 8  # a phantom change for a plant that is not simulated (mount it by hand)
 
 
 REJECT_MESSAGES = {
@@ -272,6 +329,7 @@ REJECT_MESSAGES = {
     RejectReason.INVALID_VALUE: "invalid value",
     RejectReason.UNSTABLE: "refused by the stability guard: alpha above the stability limit (event value)",
     RejectReason.NOT_MANUAL: "the plant's operator is not manual (start with --operator manual)",
+    RejectReason.NOT_SIMULATED: "the plant is not simulated: mount the phantom by hand and confirm",
 }
 
 

@@ -7,7 +7,8 @@ group with SIGKILL after a random 1-4 s, then checks:
 - `PRAGMA integrity_check` of the SQLite store;
 - every press/control the API acknowledged (HTTP 200) is in `events` (and presses) -> events_lost;
 - samples lost = the loop's last sample (its shared-memory ring survives the kill) minus the
-  last sample in the MCAP file, in ms of loop time.
+  newest sample in the run's MCAP files, in ms of loop time;
+- the 1-minute load average at each kill (the machine is shared with other jobs).
 Only processes this script started are killed; their shared memory is unlinked afterwards,
 and so are the POSIX semaphores (`/dev/shm/sem.mp-*`, multiprocessing's queue and event locks)
 they had mapped just before the kill: SIGKILL also kills the resource tracker that would
@@ -47,6 +48,7 @@ from benchmarks.common import free_port, wait_healthy  # noqa: E402
 
 DT_MS = 0.2
 MAX_ROUND_S = 120.0
+START_ATTEMPTS = 3  # a backend that does not come up is started again (its failure is reported)
 
 
 def group_semaphores(pgid: int) -> set[str]:
@@ -102,6 +104,10 @@ def _presser(base: str, op: dict, sup: dict, stop: threading.Event, acked: list,
                 errors.append(f"{r.status_code} {r.text[:120]}")
 
 
+class BackendStartError(RuntimeError):
+    """The backend did not come up (e.g. numba recompiling on a loaded machine): no kill was measured."""
+
+
 def one_round(cli: Path, data_dir: Path, hold_s: float, log: Path) -> dict:
     port = free_port()
     tok = "kill-" + os.urandom(8).hex()
@@ -115,12 +121,13 @@ def one_round(cli: Path, data_dir: Path, hold_s: float, log: Path) -> dict:
     run_id = 0
     acked: list[int] = []
     errors: list[str] = []
+    load_1min = None
     stop = threading.Event()
     try:
         try:
             wait_healthy(base, proc)
         except RuntimeError as exc:
-            raise RuntimeError(f"{exc}; see {log}") from None
+            raise BackendStartError(f"{exc}; see {log}") from None
         with sqlite3.connect(data_dir / STORE_FILE) as db:
             run_id, shm_name = db.execute("SELECT id, shm_name FROM runs ORDER BY id DESC LIMIT 1").fetchone()
         t = threading.Thread(target=_presser, args=(base, {"Authorization": f"Bearer {tok}-op"},
@@ -129,6 +136,7 @@ def one_round(cli: Path, data_dir: Path, hold_s: float, log: Path) -> dict:
         t.start()
         time.sleep(hold_s)
         acked_at_kill = list(acked)  # a response read before the kill was acknowledged before it
+        load_1min = os.getloadavg()[0]  # the machine is shared: say how busy it was
     finally:
         stop.set()
         sems = group_semaphores(proc.pid)  # start_new_session: the group id is the leader's pid
@@ -154,24 +162,25 @@ def one_round(cli: Path, data_dir: Path, hold_s: float, log: Path) -> dict:
     try:
         integrity = db.execute("PRAGMA integrity_check").fetchone()[0]
         have = {r[0] for r in db.execute("SELECT seq FROM events WHERE run_id=?", (run_id,))}
-        path = db.execute("SELECT path FROM recordings WHERE run_id=? ORDER BY id DESC LIMIT 1", (run_id,)).fetchone()
+        paths = [r[0] for r in db.execute("SELECT path FROM recordings WHERE run_id=? ORDER BY id", (run_id,))]
         audit = db.execute("SELECT COUNT(*) FROM audit WHERE run_id=?", (run_id,)).fetchone()[0]
     finally:
         db.close()
     lost_events = [s for s in acked_at_kill if s not in have]
+    # The newest sample on disk, whichever of the run's files (run file, trial files) holds it.
     last = 0
     mcap_error = ""
-    if path:
+    for path in paths:
         try:
-            rec = read_recording(path[0])
-            last = int(rec.samples["seq"][-1]) if len(rec.samples) else 0
+            rec = read_recording(path)
+            last = max(last, int(rec.samples["seq"].max()) if len(rec.samples) else 0)
         except RecordingFormatError as exc:
             mcap_error = str(exc)
     lost_ms = (head - last) * DT_MS if head is not None else None
     return {"run_id": run_id, "hold_s": round(hold_s, 3), "acked": len(acked_at_kill), "events_lost": len(lost_events),
             "audit_rows": audit, "integrity": integrity, "ring_head": head, "mcap_last_seq": last,
             "samples_lost_ms": lost_ms, "mcap_error": mcap_error, "http_errors": errors[:3],
-            "semaphores_unlinked": sems_unlinked}
+            "semaphores_unlinked": sems_unlinked, "load_1min": load_1min}
 
 
 def run(kills: int, seed: int = 1, data_dir: Path | None = None, min_s: float = 1.0, max_s: float = 4.0) -> dict:
@@ -181,10 +190,19 @@ def run(kills: int, seed: int = 1, data_dir: Path | None = None, min_s: float = 
     data_dir.mkdir(parents=True, exist_ok=True)
     rng = random.Random(seed)
     rounds = []
+    start_failures: list[str] = []  # starts that never got healthy (retried; not kills)
     t0 = time.monotonic()
     try:
         for _ in range(kills):
-            rounds.append(one_round(cli, data_dir, rng.uniform(min_s, max_s), data_dir / "backend.log"))
+            hold = rng.uniform(min_s, max_s)
+            for attempt in range(START_ATTEMPTS):
+                try:
+                    rounds.append(one_round(cli, data_dir, hold, data_dir / "backend.log"))
+                    break
+                except BackendStartError as exc:
+                    start_failures.append(str(exc))
+                    if attempt == START_ATTEMPTS - 1:
+                        raise
     except BaseException:
         own = False  # keep the data directory and backend.log to see why
         print(f"kill_recording: stopped after {len(rounds)} kills; data kept in {data_dir}", file=sys.stderr)
@@ -212,9 +230,16 @@ def run(kills: int, seed: int = 1, data_dir: Path | None = None, min_s: float = 
         "mcap_errors": [r["mcap_error"] for r in rounds if r["mcap_error"]],
         "recording_statuses_after": statuses,
         "semaphores_unlinked": sum(r["semaphores_unlinked"] for r in rounds) + final["semaphores_unlinked"],
+        "start_failures": start_failures,
         "seconds": round(time.monotonic() - t0, 1),
+        "cpus": os.cpu_count(),
+        "load_1min_at_kills": _spread([r["load_1min"] for r in rounds if r["load_1min"] is not None]),
         "rounds": rounds,
     }
+
+
+def _spread(xs: list[float]) -> dict | None:
+    return {"min": min(xs), "p50": float(np.percentile(xs, 50)), "max": max(xs)} if xs else None
 
 
 def main() -> int:
@@ -232,7 +257,7 @@ def main() -> int:
     summary = {k: res[k] for k in ("kills", "events_acknowledged", "events_lost", "integrity_failures",
                                    "samples_lost_ms_max", "samples_lost_ms_p50", "samples_lost_ms_p90",
                                    "rounds_over_20ms", "recording_statuses_after", "semaphores_unlinked",
-                                   "seconds")}
+                                   "seconds", "cpus", "load_1min_at_kills")}
     print(json.dumps(summary, indent=2))
     return 0 if res["events_lost"] == 0 and res["integrity_failures"] == 0 else 1
 

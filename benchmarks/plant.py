@@ -1,4 +1,4 @@
-"""Benchmark the simulated plant: simulated seconds per wall second for one trial (goal >= 100x real time).
+"""Benchmark the simulated plant and the step kernel: simulated seconds per wall second (goals: plant >= 100x, `simulate` >= 800x real time).
 
 One trial = seed 001's brain phantom (0.8 mm membrane at 35 mm), a constant 2 mm/s hand
 path from 15 mm above the surface to 70 mm deep, 45.5 s simulated at dt = 0.2 ms. Three ways:
@@ -9,8 +9,11 @@ path from 15 mm above the surface to 70 mm deep, 45.5 s simulated at dt = 0.2 ms
               loop compiled too; the operator path and the noise are generated inside the
               timed call. Gives the same readings as live_step for the same seed
               (tests/unit/test_plant_device.py).
-  kernel      the full Kernel.step (plant + safety + controller + detectors + estimator + rings),
-              as `needle-console simulate` runs it (a shorter 10 s slice)
+  kernel_step the full Kernel.step per sample from Python (plant + safety + controller +
+              detectors + estimator + ring write, one compiled call each): the live loop's path
+              (a shorter 10 s slice)
+  simulate    `needle-console simulate`'s run_trial: one 30 s trial through Kernel.run, the
+              same compiled step in one compiled loop (issue 6 goal >= 800x real time)
 Best of 3 runs each (compile time excluded by a warm-up).
 
     python benchmarks/plant.py --json out.json
@@ -29,8 +32,11 @@ from benchmarks.common import write_result  # noqa: E402
 from backend.config import Settings
 from backend.plant.presets import with_membranes
 from backend.plant.sim import SimPlant
+from backend.plant import make_plant
 from backend.plant.simulate import default_seconds, run_trial
-from backend.types import Command
+from backend.runtime.kernel import Kernel
+from backend.runtime.ring import Ring
+from backend.types import EVENT_DTYPE, SAMPLE_DTYPE, Command
 
 
 def trial_settings() -> Settings:
@@ -72,11 +78,24 @@ def main() -> int:
         return plant
 
     kernel_s = 10.0
+    kn = int(round(kernel_s / dt))
+
+    def kernel_step():
+        cap = 1 << 14
+        samples = Ring(memoryview(bytearray(Ring.nbytes(SAMPLE_DTYPE, cap))), 0, SAMPLE_DTYPE, cap)
+        events = Ring(memoryview(bytearray(Ring.nbytes(EVENT_DTYPE, 4096))), 0, EVENT_DTYPE, 4096)
+        k = Kernel(s, make_plant("sim", s), samples, events)
+        step = k.step
+        for _ in range(kn):
+            step()
+
+    sim_s = 30.0
     t_live = best_of(live)
     ruptures_live = live().reading.true_punctures
     t_comp = best_of(compiled)
     ruptures_comp = compiled().reading.true_punctures
-    t_kernel = best_of(lambda: run_trial(s, kernel_s), runs=1)
+    t_kernel = best_of(kernel_step, runs=1)
+    t_sim = best_of(lambda: run_trial(s, sim_s))
     result = {
         "benchmark": "plant",
         "trial": "brain-phantom, 0.8 mm membrane at 35 mm, constant 2 mm/s hand path, dt 0.2 ms",
@@ -90,9 +109,13 @@ def main() -> int:
         "compiled_realtime_factor": seconds / t_comp,
         "compiled_step_us": 1e6 * t_comp / n,
         "compiled_ruptures": ruptures_comp,
-        "kernel_simulated_s": kernel_s,
-        "kernel_realtime_factor": kernel_s / t_kernel,
-        "kernel_step_us": 1e6 * t_kernel / (kernel_s / dt),
+        "kernel_step_simulated_s": kernel_s,
+        "kernel_step_realtime_factor": kernel_s / t_kernel,
+        "kernel_step_us": 1e6 * t_kernel / kn,
+        "simulate_simulated_s": sim_s,
+        "simulate_wall_s": t_sim,
+        "simulate_realtime_factor": sim_s / t_sim,
+        "simulate_step_us": 1e6 * t_sim / (sim_s / dt),
     }
     write_result(args.json, result)
     return 0

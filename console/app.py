@@ -125,7 +125,7 @@ class ConsoleApp:
                 self._phase = msg.last.phase
                 self._dirty = True
         elif isinstance(msg, EventMsg):
-            if msg.kind in MARKED_KINDS and not self._blinded:
+            if msg.kind in MARKED_KINDS and not self._blinded and msg.tip_depth_m is not None:
                 self.graph.add_event(msg.t_s)
                 self.scene.add_event_marker(msg.seq, msg.label, msg.tip_depth_m, msg.kind != "phase")
             if msg.kind == "replay" and self._replay is not None:
@@ -237,9 +237,10 @@ def replay_text(st: ReplayState) -> str:
     return f"**REPLAY** of {name} · x{st.speed:g} · {st.status} (recorded data, no device is driven)"
 
 
-def press_ack_text(press_id: int, tip_depth_m: float, loop_time_s: float, blinded: bool) -> str:
-    """The on-screen acknowledgement; without the depth while blinded (it would reveal the membrane's)."""
-    if blinded:
+def press_ack_text(press_id: int, tip_depth_m: float | None, loop_time_s: float, blinded: bool) -> str:
+    """The on-screen acknowledgement; without the depth while blinded (it would reveal the membrane's;
+    the API then sends none)."""
+    if blinded or tip_depth_m is None:
         return f"**Press #{press_id} acknowledged** (loop time {loop_time_s:.3f} s)"
     return (f"**Press #{press_id} acknowledged** at needle depth "
             f"**{tip_depth_m * 1e3:.2f} mm** (loop time {loop_time_s:.3f} s)")

@@ -3,7 +3,7 @@
 "use strict";
 const token = new URLSearchParams(location.search).get("token") || "";
 const $ = (id) => document.getElementById(id);
-const mm = (m) => (m * 1e3).toFixed(2) + " mm";
+const mm = (m) => (m === null || m === undefined ? "— (blinded)" : (m * 1e3).toFixed(2) + " mm");
 const mN = (n) => (n * 1e3).toFixed(0) + " mN";
 const ms = (x) => x.toFixed(2) + " ms";
 

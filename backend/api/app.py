@@ -24,7 +24,7 @@ from backend.api.stream import TelemetryHub
 from backend.config import Settings
 from backend.trials.manager import TrialManager
 from backend.runtime.loop import LoopProcess
-from backend.recording.recorder import Recorder
+from backend.recording.recorder import Recorder, RecorderFault
 from backend.recording.store import StoreError
 from backend.trials.persist import TrialStore
 from backend.runtime.kernel import CMD_ALARM
@@ -80,7 +80,9 @@ def create_app(settings: Settings) -> FastAPI:
         )
         if recorder is not None and recorder.store is not None:
             # Trial sessions persist in the study store; earlier ones are listed again.
-            trial_store = TrialStore(recorder.store, recorder.run_id, lambda: recorder.recording_id or None)
+            # Each trial gets its own MCAP file (opened at start, closed when it ends).
+            trial_store = TrialStore(recorder.store, recorder.run_id, lambda: recorder.recording_id or None,
+                                     recorder=recorder)
             for sid in app.state.trials.attach(trial_store):
                 print(f"trials: session {sid} was active when the backend stopped; closed as interrupted",
                       file=sys.stderr, flush=True)
@@ -109,6 +111,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.state.trial_status = None
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StoreError, _store_error)
+    app.add_exception_handler(RecorderFault, _store_error)  # a trial refused to start unrecorded
     app.include_router(system.router)
     app.include_router(commands.router)
     app.include_router(stream.router)

@@ -83,8 +83,8 @@ class EventMsg(_Model):
     label: str = Field(description="phase name, alarm code, mode, ... depending on kind")
     t_s: float
     sample_seq: int
-    pos_m: float
-    tip_depth_m: float
+    pos_m: float | None = Field(description="needle position (m); null for a blinded operator during a trial session")
+    tip_depth_m: float | None = Field(description="tip depth (m); null for a blinded operator during a trial session")
     value: float = Field(description="kind-specific: alpha, alarm priority, press id, detector confidence (0-1)")
     priority: Literal["high", "medium", "low"] | None = None
     message: str = ""
@@ -205,14 +205,16 @@ class StreamEnvelope(_Model):
 
 
 class PressAck(_Model):
-    """POST /api/press answer: when and where the loop applied the press."""
+    """POST /api/press answer: when and where the loop applied the press. For the operator role
+    during a trial session `pos_m` and `tip_depth_m` are None (the depth would reveal the
+    membrane's); the supervisor gets them."""
 
     press_id: int
     event_seq: int
     loop_time_s: float
     seq: int = Field(description="sample sequence number at which the press was applied")
-    pos_m: float
-    tip_depth_m: float
+    pos_m: float | None
+    tip_depth_m: float | None
 
 
 class ControlRequest(_Model):

@@ -2,9 +2,10 @@
 
 One pump task polls the rings (events at ~100 Hz so command acknowledgements are quick,
 display frames at `frame_rate_hz`). Frames are decimated with min/max per bucket so a
-5 ms spike is never averaged away. Every client has its own bounded queue: a slow client
-has its stale frames dropped (it is told how many), never slows the others or the loop;
-events are never thinned.
+5 ms spike is never averaged away. Each frame and event is serialised to JSON once (a
+`Wire`, shared by every client of a role), not once per client. Every client has its own
+bounded queue: a slow client has its stale frames dropped and gets the latest one (it is
+told how many it missed), never slows the others or the loop; events are never thinned.
 """
 
 from __future__ import annotations
@@ -87,6 +88,9 @@ def event_msg(row: np.void) -> EventMsg:
     elif kind == EventKind.LOOP_STARTED:
         label = "loop-started"
         message = "control loop started"
+    elif kind == EventKind.PHANTOM:  # a trial condition: never in OPERATOR_BLINDED_KINDS
+        label = "phantom"
+        message = f"simulated phantom: membrane at depth {float(row['value']) * 1e3:.1f} mm"
     elif kind == EventKind.OPERATOR:
         label = "manual-velocity"
         message = f"manual operator: intended speed {float(row['value']) * 1e3:.2f} mm/s"
@@ -118,9 +122,26 @@ def build_frame(rows: np.ndarray, bucket: int, lost: int, dropped: int = 0) -> F
     )
 
 
+class Wire:
+    """One outgoing message and its JSON text, serialised at most once however many clients
+    send it: the hub hands the same Wire to every client of a role, clients send `text`."""
+
+    __slots__ = ("msg", "_text")
+
+    def __init__(self, msg) -> None:
+        self.msg = msg
+        self._text: str | None = None
+
+    @property
+    def text(self) -> str:
+        if self._text is None:
+            self._text = self.msg.model_dump_json()
+        return self._text
+
+
 @dataclass(eq=False)
 class StreamClient:
-    """Per-client outbox: frames may be dropped when the client lags, events never."""
+    """Per-client outbox of Wires: frames may be dropped when the client lags, events never."""
 
     max_frames: int = 30
     role: str = "supervisor"  # "operator" clients are blinded while a trial session is active
@@ -129,36 +150,46 @@ class StreamClient:
     dropped: int = 0
     wake: asyncio.Event = field(default_factory=asyncio.Event)
 
-    def put_frame(self, frame: FrameMsg) -> None:
+    def put_frame(self, frame: Wire) -> None:
         if len(self.frames) >= self.max_frames:
             self.dropped += len(self.frames)
             self.frames.clear()  # a slow client skips to the latest frame
         self.frames.append(frame)
         self.wake.set()
 
-    def put_event(self, event: EventMsg) -> None:
+    def put_event(self, event: Wire) -> None:
         self.events.append(event)
         self.wake.set()
 
-    async def next_messages(self) -> list:
+    async def next_messages(self) -> list[str]:
+        """Wait for something to send; return the JSON texts: every event, then the frames
+        (the first one re-serialised with `dropped_frames` if frames were dropped: rare, this
+        client only)."""
         await self.wake.wait()
         self.wake.clear()
-        out: list = []
-        while self.events:
-            out.append(self.events.popleft())
+        out: list[str] = [w.text for w in self.events]
+        self.events.clear()
         dropped, self.dropped = self.dropped, 0
-        while self.frames:
-            f = self.frames.popleft()
+        for w in self.frames:
             if dropped:
-                f = f.model_copy(update={"dropped_frames": dropped})
+                out.append(w.msg.model_copy(update={"dropped_frames": dropped}).model_dump_json())
                 dropped = 0
-            out.append(f)
+            else:
+                out.append(w.text)
+        self.frames.clear()
         return out
 
 
 # While a trial session is active the operator role gets no frames and only these event kinds
 # (its own presses and safety), so neither condition nor membrane cues reach it (issue 7 blinding).
 OPERATOR_BLINDED_KINDS = frozenset({"press", "alarm", "estop", "alarm_ack", "loop_started", "rejected"})
+
+
+def blinded_event(msg: EventMsg) -> EventMsg:
+    """The operator's copy of an event during a trial session: no position or depth (a press's
+    depth would reveal where the membrane is), and a message without them."""
+    message = "membrane detected (recorded)" if msg.kind == "press" else msg.message
+    return msg.model_copy(update={"pos_m": None, "tip_depth_m": None, "message": message})
 
 
 def operator_may_see(msg, blinded: bool) -> bool:
@@ -230,9 +261,13 @@ class TelemetryHub:
                 self.replay_speed = float(row["value"])
             self.recent_events.append(msg)
             blinded = self.blind_operator()
+            wire = Wire(msg)
+            op_wire = Wire(blinded_event(msg)) if blinded and operator_may_see(msg, True) else wire
             for c in self.clients:
-                if c.role != "operator" or operator_may_see(msg, blinded):
-                    c.put_event(msg)
+                if c.role != "operator":
+                    c.put_event(wire)
+                elif operator_may_see(msg, blinded):
+                    c.put_event(op_wire)
             fut = self._waiters.pop(msg.cmd_id, None) if msg.cmd_id else None
             if fut is not None and not fut.done():
                 fut.set_result(msg)
@@ -259,7 +294,7 @@ class TelemetryHub:
             return
         rows = self._pending[0] if len(self._pending) == 1 else np.concatenate(self._pending)
         self._pending = []
-        frame = build_frame(rows, self.bucket, self._pending_lost)
+        frame = Wire(build_frame(rows, self.bucket, self._pending_lost))
         self._pending_lost = 0
         blinded = self.blind_operator()
         for c in self.clients:
@@ -268,10 +303,11 @@ class TelemetryHub:
 
     def publish(self, msg, operator_msg=None) -> None:
         """Send a trial/score message: `msg` to supervisors, `operator_msg` (None = nothing) to operators."""
+        wires = {"supervisor": Wire(msg), "operator": None if operator_msg is None else Wire(operator_msg)}
         for c in self.clients:
-            m = msg if c.role != "operator" else operator_msg
-            if m is not None:
-                c.put_event(m)
+            w = wires["operator" if c.role == "operator" else "supervisor"]
+            if w is not None:
+                c.put_event(w)
 
     async def run(self) -> None:
         """Pump forever (cancelled at shutdown)."""

@@ -3,62 +3,98 @@
 Each detection carries a confidence in (0, 1): r / (1 + r) with r the tracker's `evidence`
 (the triggering statistic over its threshold, >= 1 at the trigger), so 0.5 means "just at
 threshold" and values near 1 a wide margin. It is a margin score, not a calibrated probability.
+
+One implementation: `detector_update` (numba, flat arrays; the layout and `pack_detector`,
+`new_detector_state`, `detector_reset` live in phases.py beside `tracker_update`, which it
+calls) is the step of `InsertionDetector` and of the compiled pipeline.
 """
 
 from __future__ import annotations
 
-from backend.estimation.phases import PhaseConfig, PhaseTracker
+from backend._jit import njit
+from backend.estimation.phases import (  # noqa: F401 - re-exported: the detector's flat-array API
+    DS_CHANGED, DS_CONFIDENCE, DS_EVENT, DS_EVIDENCE, DS_PHASE, N_DET_P, N_DET_S, PHASES, PhaseConfig,
+    detector_reset, new_detector_state, pack_detector, tracker_update,
+)
 from backend.types import EventKind, Phase
 
-_INSIDE = (Phase.II, Phase.MEMBRANE_CONTACT, Phase.POST_PUNCTURE)
+_AIR, _I, _II, _III = int(Phase.AIR), int(Phase.I), int(Phase.II), int(Phase.III)
+_MEMB, _POST = int(Phase.MEMBRANE_CONTACT), int(Phase.POST_PUNCTURE)
+_EV_CONTACT, _EV_PUNCTURE = int(EventKind.CONTACT), int(EventKind.PUNCTURE)
+_EV_MEMBRANE, _EV_EXIT = int(EventKind.MEMBRANE_CONTACT), int(EventKind.EXIT)
 
 
-def transition_event(old: Phase, new: Phase) -> int:
-    """EventKind of a phase transition that is a detection, else 0."""
-    if old == Phase.AIR and new == Phase.I:
-        return EventKind.CONTACT
-    if new == Phase.POST_PUNCTURE and old in (Phase.I, Phase.MEMBRANE_CONTACT):
-        return EventKind.PUNCTURE
-    if new == Phase.MEMBRANE_CONTACT:
-        return EventKind.MEMBRANE_CONTACT
-    if new == Phase.III and old in _INSIDE:
-        return EventKind.EXIT
+@njit(inline=True)
+def transition_event(old, new):
+    """EventKind code of a phase transition (Phase codes) that is a detection, else 0."""
+    if old == _AIR and new == _I:
+        return _EV_CONTACT
+    if new == _POST and (old == _I or old == _MEMB):
+        return _EV_PUNCTURE
+    if new == _MEMB:
+        return _EV_MEMBRANE
+    if new == _III and (old == _II or old == _MEMB or old == _POST):
+        return _EV_EXIT
     return 0
 
 
-class InsertionDetector:
-    """Phase tracker + detections; `update` once per sample (allocation-free).
+@njit(inline=True)
+def detector_update(p, s, tip_force_n, shaft_force_n, vel_mps, dt_s):
+    """Feed measured tip/shaft force (N) and velocity (m/s); returns the detected EventKind code or 0.
 
-    After `update`: `phase`, `changed` (phase differs from the previous sample), `event`
-    (EventKind or 0) and `confidence` of that event.
+    Leaves in `s`: DS_PHASE, DS_CHANGED (1.0 if the phase changed), DS_EVENT, and DS_CONFIDENCE
+    (of the last detection; unchanged when this update detected nothing).
+    """
+    old = int(s[DS_PHASE])
+    new = tracker_update(p, s, tip_force_n, shaft_force_n, vel_mps, dt_s)
+    if new == old:
+        s[DS_CHANGED] = 0.0
+        s[DS_EVENT] = 0.0
+        return 0
+    s[DS_CHANGED] = 1.0
+    ev = transition_event(old, new)
+    s[DS_EVENT] = ev
+    if ev != 0:
+        r = s[DS_EVIDENCE]
+        s[DS_CONFIDENCE] = r / (1.0 + r) if r > 0.0 else 0.0
+    return ev
+
+
+class InsertionDetector:
+    """Phase tracker + detections; `update` once per sample. A thin wrapper over `detector_update`.
+
+    Holds `p` (N_DET_P,) and `s` (N_DET_S,), the arrays a compiled pipeline may share. After
+    `update` (read from `s`): `phase`, `changed` (phase differs from the previous sample),
+    `event` (EventKind code or 0) and `confidence` of the last detection.
     """
 
-    __slots__ = ("tracker", "phase", "changed", "event", "confidence")
+    __slots__ = ("cfg", "p", "s")
 
     def __init__(self, cfg: PhaseConfig | None = None) -> None:
-        self.tracker = PhaseTracker(cfg)
+        self.cfg = cfg or PhaseConfig()
+        self.p = pack_detector(self.cfg)
+        self.s = new_detector_state()
         self.reset()
 
     def reset(self) -> None:
-        self.tracker.reset()
-        self.phase = self.tracker.phase
-        self.changed = False
-        self.event = 0
-        self.confidence = 0.0
+        detector_reset(self.p, self.s)
 
     def update(self, tip_force_n: float, shaft_force_n: float, vel_mps: float, dt_s: float) -> int:
-        """Feed measured tip/shaft force (N) and velocity (m/s); returns the detected EventKind or 0."""
-        old = self.phase
-        new = self.tracker.update(tip_force_n, shaft_force_n, dt_s, vel_mps)
-        self.phase = new
-        if new == old:
-            self.changed = False
-            self.event = 0
-            return 0
-        self.changed = True
-        ev = transition_event(old, new)
-        self.event = ev
-        if ev:
-            r = self.tracker.evidence
-            self.confidence = r / (1.0 + r) if r > 0.0 else 0.0
-        return ev
+        """Feed measured tip/shaft force (N) and velocity (m/s); returns the detected EventKind code or 0."""
+        return detector_update(self.p, self.s, float(tip_force_n), float(shaft_force_n), float(vel_mps), float(dt_s))
+
+    @property
+    def phase(self) -> Phase:
+        return PHASES[int(self.s[DS_PHASE])]
+
+    @property
+    def changed(self) -> bool:
+        return bool(self.s[DS_CHANGED] != 0.0)
+
+    @property
+    def event(self) -> int:
+        return int(self.s[DS_EVENT])
+
+    @property
+    def confidence(self) -> float:
+        return float(self.s[DS_CONFIDENCE])

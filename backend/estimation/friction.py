@@ -15,6 +15,9 @@ a disturbance on a regressor r to track the friction-slope change Delta(mu P) * 
   friction = (k0 + theta) * L.
 
 Estimated tip force = lam - friction. Phases come from the causal phase tracker (phases.py).
+
+One implementation: `estimator_step` (numba, flat arrays from `pack_estimator`) is the step of
+the live `FrictionEstimator`, of `estimate_offline` and of the compiled pipeline.
 """
 
 from __future__ import annotations
@@ -23,11 +26,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
+from backend._jit import njit
 from backend.config import ConfigError
-from backend.estimation.observer import DisturbanceObserver, design
-from backend.estimation.rls import ScalarRLS
+from backend.estimation.observer import N_OBS_P, N_OBS_S, OBS_W, design, observer_reset, observer_step, pack_observer
+from backend.estimation.rls import N_RLS_P, N_RLS_S, pack_rls, rls_reset, rls_update
 from backend.types import Phase
 
 VARIANTS = ("paper", "phase-aware")
@@ -72,184 +75,179 @@ class EstimatorConfig:
         return self
 
 
-class FrictionEstimator:
-    """Live, allocation-free estimator: call `step` once per sample at the design dt.
+# Parameters (p[...]): the observer's N_OBS_P from EP_OBS, the RLS's N_RLS_P from EP_RLS, k0 (N/m),
+# d*pi (m), input clips (N, m), variant flag (1.0 = phase-aware).
+EP_OBS, EP_RLS = 0, 15
+EP_K0, EP_DPI, EP_LIM_F, EP_LIM_X, EP_PHASE_AWARE = 18, 19, 20, 21, 22
+N_EST_P = 23
+# State (s[...]): observer z = [x, v, w] from ES_OBS (its w is ES_DIST, N), RLS from ES_RLS,
+# contact bookkeeping (inside/exited flags 0.0/1.0, puncture depth x_p and frozen exit length, m),
+# and the last step's outputs: friction, tip force (N), Delta(mu P) (N/m^2), regressor (m).
+ES_OBS, ES_RLS = 0, 3
+ES_DIST = ES_OBS + OBS_W
+ES_INSIDE, ES_EXITED, ES_XP, ES_LEXIT = 6, 7, 8, 9
+ES_FRIC, ES_TIP, ES_PARAM, ES_CONTACT = 10, 11, 12, 13
+N_EST_S = 14
+assert EP_RLS == EP_OBS + N_OBS_P and EP_K0 == EP_RLS + N_RLS_P
+assert ES_RLS == ES_OBS + N_OBS_S and ES_INSIDE == ES_RLS + N_RLS_S
 
-    After `step`: friction_n, tip_force_n, disturbance_n (w, N), param_n_per_m2 (Delta(mu P)),
-    contact_m (the regressor: x for `paper`, L for `phase-aware`).
+
+def pack_estimator(cfg: EstimatorConfig, dt_s: float) -> np.ndarray:
+    """Params (N_EST_P,) for a validated config at the loop period dt_s (observer designed for that dt)."""
+    cfg.validate()
+    k0 = cfg.stiffness_n_per_m
+    p = np.zeros(N_EST_P)
+    pack_observer(p, EP_OBS, *design(cfg.needle_mass_kg, cfg.velocity_coefficient_n_s_per_m, k0, dt_s,
+                                     cfg.observer_pole_rad_s))
+    pack_rls(p, EP_RLS, cfg.forgetting, cfg.rls_floor_m2)
+    p[EP_K0] = k0
+    p[EP_DPI] = cfg.needle_diameter_m * math.pi
+    p[EP_LIM_F] = cfg.max_input_force_n
+    p[EP_LIM_X] = cfg.max_input_pos_m
+    p[EP_PHASE_AWARE] = 1.0 if cfg.variant == "phase-aware" else 0.0
+    return p
+
+
+def new_estimator_state() -> np.ndarray:
+    """Zeroed state (N_EST_S,); call `estimator_reset` before the first step."""
+    return np.zeros(N_EST_S)
+
+
+@njit
+def estimator_reset(p, s):
+    """Observer at rest at x = 0, RLS at its floor (theta = 0), no contact, outputs 0."""
+    s[:] = 0.0
+    observer_reset(s, ES_OBS, 0.0)
+    rls_reset(p, s, EP_RLS, ES_RLS)
+
+
+@njit(inline=True)
+def estimator_step(p, s, total_force_n, depth_m, phase):
+    """One sample: total force (N), tip depth below the surface (m), current Phase code (int); returns friction (N).
+
+    Also leaves in `s`: ES_TIP (estimated tip force = total - friction, N), ES_DIST (observer
+    disturbance, N), ES_PARAM (Delta(mu P), N/m^2), ES_CONTACT (regressor, m), ES_FRIC.
+    """
+    lim = p[EP_LIM_F]
+    lam = total_force_n
+    if lam != lam:  # NaN: hold the input at zero rather than poisoning the state
+        lam = 0.0
+    lam = lam if lam < lim else lim
+    lam = lam if lam > -lim else -lim
+    x = depth_m if depth_m > 0.0 else 0.0  # displacement into the tissue (NaN -> 0)
+    if x > p[EP_LIM_X]:
+        x = p[EP_LIM_X]
+    w = observer_step(p, s, EP_OBS, ES_OBS, lam, x)
+    k0 = p[EP_K0]
+    if p[EP_PHASE_AWARE] != 0.0:
+        if phase == _AIR or phase == _I:
+            s[ES_INSIDE] = 0.0
+            s[ES_EXITED] = 0.0
+            reg = 0.0
+            target = 0.0
+        else:
+            if s[ES_INSIDE] == 0.0:
+                s[ES_INSIDE] = 1.0
+                s[ES_XP] = x
+            reg = x - s[ES_XP]
+            if reg < 0.0:
+                reg = 0.0
+            if phase == _III:
+                if s[ES_EXITED] == 0.0:
+                    s[ES_EXITED] = 1.0
+                    s[ES_LEXIT] = reg
+                reg = s[ES_LEXIT]
+                target = lam - k0 * reg
+            else:
+                s[ES_EXITED] = 0.0
+                target = w + k0 * (x - reg)
+    else:
+        reg = x
+        target = w
+    theta = rls_update(p, s, EP_RLS, ES_RLS, reg, target)
+    f = (k0 + theta) * reg
+    s[ES_FRIC] = f
+    s[ES_TIP] = lam - f
+    s[ES_PARAM] = theta / p[EP_DPI]
+    s[ES_CONTACT] = reg
+    return f
+
+
+class FrictionEstimator:
+    """Live estimator: `step` once per sample at the design dt; a thin wrapper over `estimator_step`.
+
+    Holds `p` (N_EST_P,) and `s` (N_EST_S,), the arrays a compiled pipeline may share. After
+    `step` (read from `s`): friction_n, tip_force_n, disturbance_n (w, N), param_n_per_m2
+    (Delta(mu P)), contact_m (the regressor: x for `paper`, L for `phase-aware`).
     """
 
-    __slots__ = ("cfg", "dt_s", "k0", "phase_aware", "obs", "rls", "lim_f", "lim_x", "dpi",
-                 "inside", "exited", "x_p", "l_exit", "friction_n", "tip_force_n", "disturbance_n",
-                 "param_n_per_m2", "contact_m", "matrices")
+    __slots__ = ("cfg", "dt_s", "k0", "p", "s")
 
     def __init__(self, cfg: EstimatorConfig, dt_s: float) -> None:
-        cfg.validate()
+        self.p = pack_estimator(cfg, dt_s)
         self.cfg = cfg
         self.dt_s = dt_s
         self.k0 = cfg.stiffness_n_per_m
-        self.phase_aware = cfg.variant == "phase-aware"
-        self.matrices = design(cfg.needle_mass_kg, cfg.velocity_coefficient_n_s_per_m, self.k0, dt_s, cfg.observer_pole_rad_s)
-        self.obs = DisturbanceObserver(*self.matrices)
-        self.rls = ScalarRLS(cfg.forgetting, cfg.rls_floor_m2)
-        self.lim_f = cfg.max_input_force_n
-        self.lim_x = cfg.max_input_pos_m
-        self.dpi = cfg.needle_diameter_m * math.pi
+        self.s = new_estimator_state()
         self.reset()
 
     def reset(self) -> None:
-        self.obs.reset()
-        self.rls.reset()
-        self.inside = False
-        self.exited = False
-        self.x_p = 0.0
-        self.l_exit = 0.0
-        self.friction_n = 0.0
-        self.tip_force_n = 0.0
-        self.disturbance_n = 0.0
-        self.param_n_per_m2 = 0.0
-        self.contact_m = 0.0
+        estimator_reset(self.p, self.s)
 
     def step(self, total_force_n: float, depth_m: float, phase: int) -> float:
         """One sample: total force (N), tip depth below the surface (m), current Phase; returns friction (N)."""
-        lim = self.lim_f
-        lam = total_force_n
-        if lam != lam:  # NaN: hold the input at zero rather than poisoning the state
-            lam = 0.0
-        lam = lam if lam < lim else lim
-        lam = lam if lam > -lim else -lim
-        x = depth_m if depth_m > 0.0 else 0.0  # displacement into the tissue (NaN -> 0)
-        if x > self.lim_x:
-            x = self.lim_x
-        w = self.obs.step(lam, x)
-        k0 = self.k0
-        if self.phase_aware:
-            if phase == _AIR or phase == _I:
-                self.inside = self.exited = False
-                reg = target = 0.0
-            else:
-                if not self.inside:
-                    self.inside = True
-                    self.x_p = x
-                reg = x - self.x_p
-                if reg < 0.0:
-                    reg = 0.0
-                if phase == _III:
-                    if not self.exited:
-                        self.exited = True
-                        self.l_exit = reg
-                    reg = self.l_exit
-                    target = lam - k0 * reg
-                else:
-                    self.exited = False
-                    target = w + k0 * (x - reg)
-        else:
-            reg = x
-            target = w
-        theta = self.rls.update(reg, target)
-        f = (k0 + theta) * reg
-        self.friction_n = f
-        self.tip_force_n = lam - f
-        self.disturbance_n = w
-        self.param_n_per_m2 = theta / self.dpi
-        self.contact_m = reg
-        return f
+        return estimator_step(self.p, self.s, float(total_force_n), float(depth_m), int(phase))
+
+    @property
+    def friction_n(self) -> float:
+        return float(self.s[ES_FRIC])
+
+    @property
+    def tip_force_n(self) -> float:
+        return float(self.s[ES_TIP])
+
+    @property
+    def disturbance_n(self) -> float:
+        return float(self.s[ES_DIST])
+
+    @property
+    def param_n_per_m2(self) -> float:
+        return float(self.s[ES_PARAM])
+
+    @property
+    def contact_m(self) -> float:
+        return float(self.s[ES_CONTACT])
 
 
-@njit(cache=True)
-def _estimate_loop(ad, bd, ld, phase_aware, k0, dpi, forget, p_floor, lim_f, lim_x, total, depth, phase,
-                   f_out, tip_out, w_out, param_out, reg_out):
-    """`FrictionEstimator.step` (with `DisturbanceObserver.step` and `ScalarRLS.update`) line for
-    line over whole arrays: the same float operations in the same order, so every output equals
-    the live step bit for bit.
-
-    ad (9,), bd (3,), ld (3,): the observer's Ad (row-major), Bd, L. Inputs (n,): total force (N),
-    tip depth (m), phase codes. Writes friction, tip force, disturbance (N), Delta(mu P) (N/m^2)
-    and the regressor (m). Compiled by numba (cached); under NUMBA_DISABLE_JIT=1 it runs as Python.
-    """
-    a00, a01, a02, a10, a11, a12, a20, a21, a22 = ad[0], ad[1], ad[2], ad[3], ad[4], ad[5], ad[6], ad[7], ad[8]
-    b0, b1, b2 = bd[0], bd[1], bd[2]
-    l0, l1, l2 = ld[0], ld[1], ld[2]
-    zx = zv = zw = 0.0
-    fl = (1.0 - forget) * p_floor
-    p = fl / (1.0 - forget)  # ScalarRLS.reset with prior 0
-    r = 0.0
-    inside = False
-    exited = False
-    x_p = 0.0
-    l_exit = 0.0
+@njit
+def _estimate_loop(p, s, total, depth, phase, f_out, tip_out, w_out, param_out, reg_out):
+    """`estimator_step` over whole arrays (n,) from the state in `s`; writes its outputs per sample."""
     for i in range(total.shape[0]):
-        lam = total[i]
-        if lam != lam:
-            lam = 0.0
-        lam = lam if lam < lim_f else lim_f
-        lam = lam if lam > -lim_f else -lim_f
-        x = depth[i]
-        x = x if x > 0.0 else 0.0
-        if x > lim_x:
-            x = lim_x
-        e = x - zx
-        zx, zv, zw = (a00 * zx + a01 * zv + a02 * zw + b0 * lam + l0 * e,
-                      a10 * zx + a11 * zv + a12 * zw + b1 * lam + l1 * e,
-                      a20 * zx + a21 * zv + a22 * zw + b2 * lam + l2 * e)
-        w = zw
-        ph = phase[i]
-        if phase_aware:
-            if ph == _AIR or ph == _I:
-                inside = exited = False
-                reg = target = 0.0
-            else:
-                if not inside:
-                    inside = True
-                    x_p = x
-                reg = x - x_p
-                if reg < 0.0:
-                    reg = 0.0
-                if ph == _III:
-                    if not exited:
-                        exited = True
-                        l_exit = reg
-                    reg = l_exit
-                    target = lam - k0 * reg
-                else:
-                    exited = False
-                    target = w + k0 * (x - reg)
-        else:
-            reg = x
-            target = w
-        p = forget * p + reg * reg + fl
-        r = forget * r + reg * target
-        theta = r / p
-        f = (k0 + theta) * reg
-        f_out[i] = f
-        tip_out[i] = lam - f
-        w_out[i] = w
-        param_out[i] = theta / dpi
-        reg_out[i] = reg
+        f_out[i] = estimator_step(p, s, total[i], depth[i], phase[i])
+        tip_out[i] = s[ES_TIP]
+        w_out[i] = s[ES_DIST]
+        param_out[i] = s[ES_PARAM]
+        reg_out[i] = s[ES_CONTACT]
 
 
 def estimate_offline(cfg: EstimatorConfig, dt_s: float, total_force_n: np.ndarray, depth_m: np.ndarray,
                      phase: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """Whole-record form of `FrictionEstimator`: the same numbers (bit for bit), > 10 M samples/s.
+    """Whole-record form of `FrictionEstimator`: one compiled loop over `estimator_step` (bit for bit the live step).
 
     Arrays (n,): total force (N), tip depth (m), phase codes (needed by `phase-aware`).
     Returns friction_n, tip_force_n, disturbance_n, param_n_per_m2, contact_m, each (n,).
     `observer.observer_lfilter` is the observer's transfer-function form, an independent check
     (equal to < 1e-6 N, tests/unit/test_observer.py).
     """
-    cfg.validate()
-    k0 = cfg.stiffness_n_per_m
-    Ad, Bd, L = design(cfg.needle_mass_kg, cfg.velocity_coefficient_n_s_per_m, k0, dt_s, cfg.observer_pole_rad_s)
+    p = pack_estimator(cfg, dt_s)
     total = np.ascontiguousarray(total_force_n, dtype=np.float64)
     depth = np.ascontiguousarray(depth_m, dtype=np.float64)
-    phase_aware = cfg.variant == "phase-aware"
     if phase is None:
-        if phase_aware:
+        if cfg.variant == "phase-aware":
             raise ValueError("phase-aware estimation needs the phase sequence")
-        phase = np.zeros(total.shape[0], dtype=np.int32)
+        phase = np.zeros(total.shape[0], dtype=np.int64)
+    s = new_estimator_state()
+    estimator_reset(p, s)
     out = {k: np.empty_like(total) for k in ("friction_n", "tip_force_n", "disturbance_n", "param_n_per_m2", "contact_m")}
-    _estimate_loop(np.ascontiguousarray(Ad, dtype=np.float64).ravel(), np.asarray(Bd, dtype=np.float64),
-                   np.asarray(L, dtype=np.float64), phase_aware, k0, cfg.needle_diameter_m * math.pi,
-                   cfg.forgetting, cfg.rls_floor_m2, cfg.max_input_force_n, cfg.max_input_pos_m,
-                   total, depth, np.ascontiguousarray(phase), *out.values())
+    _estimate_loop(p, s, total, depth, np.ascontiguousarray(phase, dtype=np.int64), *out.values())
     return out

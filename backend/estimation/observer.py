@@ -10,8 +10,10 @@ designed in discrete time by Ackermann's formula (scipy's place_poles refuses a 
 
 The observer runs in predictor form, one sample per call (eq. 9 discretised):
     z[n+1] = Ad z[n] + Bd lam[n] + L (y[n] - z0[n])
-and reports z[n+1] as the estimate after sample n. `observer_lfilter` is the same LTI system as
-transfer functions (float64), for offline replay at >10 M samples/s.
+and reports z[n+1] as the estimate after sample n. The step is `observer_step` on flat float64
+arrays (numba-compiled); `DisturbanceObserver` and the friction estimator both call it.
+`observer_lfilter` is the same LTI system as transfer functions (float64), an independent
+offline check of the step.
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg
 import scipy.signal
+
+from backend._jit import njit
 
 
 def continuous_model(mass_kg: float, damping_n_s_per_m: float, stiffness_n_per_m: float
@@ -71,37 +75,83 @@ def design(mass_kg: float, damping_n_s_per_m: float, stiffness_n_per_m: float, d
     return Ad, Bd, L
 
 
+# Parameters (p[po + ...]): Ad (3x3, row-major), Bd (3,), L (3,).
+OBS_A, OBS_B, OBS_L = 0, 9, 12
+N_OBS_P = 15
+# State (s[so + ...]): the estimate z[n+1] = [x (m), x' (m/s), w (N)].
+OBS_X, OBS_V, OBS_W = 0, 1, 2
+N_OBS_S = 3
+
+
+def pack_observer(p: np.ndarray, po: int, Ad: np.ndarray, Bd: np.ndarray, L: np.ndarray) -> None:
+    """Write the discrete observer (from `design`) into p[po:po + N_OBS_P]."""
+    p[po + OBS_A:po + OBS_A + 9] = np.asarray(Ad, dtype=np.float64).ravel()
+    p[po + OBS_B:po + OBS_B + 3] = np.asarray(Bd, dtype=np.float64)
+    p[po + OBS_L:po + OBS_L + 3] = np.asarray(L, dtype=np.float64)
+
+
+@njit
+def observer_reset(s, so, x_m):
+    s[so + OBS_X] = x_m
+    s[so + OBS_V] = 0.0
+    s[so + OBS_W] = 0.0
+
+
+@njit(inline=True)
+def observer_step(p, s, po, so, lam_n, y_m):
+    """One sample: total force lam (N), measured position y (m); returns the disturbance w (N).
+
+    Params at p[po:], state at s[so:]; the 3x3 product unrolled to floats.
+    """
+    x = s[so + OBS_X]
+    v = s[so + OBS_V]
+    w = s[so + OBS_W]
+    e = y_m - x
+    a = po + OBS_A
+    b = po + OBS_B
+    g = po + OBS_L
+    x_new = p[a] * x + p[a + 1] * v + p[a + 2] * w + p[b] * lam_n + p[g] * e
+    v_new = p[a + 3] * x + p[a + 4] * v + p[a + 5] * w + p[b + 1] * lam_n + p[g + 1] * e
+    w_new = p[a + 6] * x + p[a + 7] * v + p[a + 8] * w + p[b + 2] * lam_n + p[g + 2] * e
+    s[so + OBS_X] = x_new
+    s[so + OBS_V] = v_new
+    s[so + OBS_W] = w_new
+    return w_new
+
+
 class DisturbanceObserver:
-    """Scalar, allocation-free observer step (the 3x3 discrete matrices unrolled to floats).
+    """Observer step on its own arrays `op` (N_OBS_P,), `os` (N_OBS_S,): a thin wrapper over `observer_step`.
 
     State after `step`: x_m (position), v_mps (velocity), w_n (disturbance, N) — the estimate
     z[n+1] given samples up to n.
     """
 
-    __slots__ = ("a", "b", "l", "x_m", "v_mps", "w_n")
+    __slots__ = ("op", "os")
 
     def __init__(self, Ad: np.ndarray, Bd: np.ndarray, L: np.ndarray) -> None:
-        self.a = tuple(float(v) for v in np.asarray(Ad).ravel())
-        self.b = tuple(float(v) for v in Bd)
-        self.l = tuple(float(v) for v in L)
+        self.op = np.zeros(N_OBS_P)
+        pack_observer(self.op, 0, Ad, Bd, L)
+        self.os = np.zeros(N_OBS_S)
         self.reset()
 
     def reset(self, x_m: float = 0.0) -> None:
-        self.x_m = x_m
-        self.v_mps = 0.0
-        self.w_n = 0.0
+        observer_reset(self.os, 0, float(x_m))
+
+    @property
+    def x_m(self) -> float:
+        return float(self.os[OBS_X])
+
+    @property
+    def v_mps(self) -> float:
+        return float(self.os[OBS_V])
+
+    @property
+    def w_n(self) -> float:
+        return float(self.os[OBS_W])
 
     def step(self, lam_n: float, y_m: float) -> float:
         """One sample: total force lam (N) and measured position y (m); returns the disturbance (N)."""
-        a00, a01, a02, a10, a11, a12, a20, a21, a22 = self.a
-        b0, b1, b2 = self.b
-        l0, l1, l2 = self.l
-        x, v, w = self.x_m, self.v_mps, self.w_n
-        e = y_m - x
-        self.x_m = a00 * x + a01 * v + a02 * w + b0 * lam_n + l0 * e
-        self.v_mps = a10 * x + a11 * v + a12 * w + b1 * lam_n + l1 * e
-        self.w_n = w_new = a20 * x + a21 * v + a22 * w + b2 * lam_n + l2 * e
-        return w_new
+        return observer_step(self.op, self.os, 0, 0, float(lam_n), float(y_m))
 
 
 def transfer_function(F: np.ndarray, g: np.ndarray, c: np.ndarray, d: float) -> tuple[np.ndarray, np.ndarray]:

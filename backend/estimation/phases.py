@@ -6,12 +6,21 @@ membrane-contact (tip force rising above its cutting baseline) and post-puncture
 tip-force drop at rupture, held for `post_hold_s`) -> III (tip exited the far side: tip force
 ~0 for `exit_dwell_s` while advancing with the shaft still in tissue, seed 000 phase III).
 Each transition records `evidence`: the triggering statistic over its threshold (>= 1).
+
+The tracker is `tracker_update` on flat float64 arrays (numba-compiled): params from
+`pack_detector`, state from `new_detector_state` (layout shared with detectors.py, whose
+`detector_update` calls it). `PhaseTracker` is a thin wrapper over the same function.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numpy as np
+
+from backend._jit import njit
+from backend.config import ConfigError
 from backend.types import Phase
 
 
@@ -37,112 +46,192 @@ class PhaseConfig:
     exit_min_vel_mps: float = 0.0005  # a stopped needle also has zero tip force: exits need advance
 
 
-_INSIDE = (Phase.II, Phase.MEMBRANE_CONTACT, Phase.POST_PUNCTURE)
+    def validate(self, name: str = "phases") -> "PhaseConfig":
+        for f in ("tip_contact_n", "shaft_contact_n", "membrane_rise_n", "surface_peak_min_n"):
+            v = getattr(self, f)
+            if not (math.isfinite(v) and v > 0.0):  # thresholds divide the evidence
+                raise ConfigError(f"{name}.{f}: must be a finite number > 0")
+        for f in ("puncture_release_n_per_s", "backoff_dwell_s", "baseline_tau_s", "smooth_tau_s", "post_hold_s",
+                  "air_dwell_s", "exit_tip_n", "exit_dwell_s", "exit_min_vel_mps"):
+            v = getattr(self, f)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ConfigError(f"{name}.{f}: must be a finite number >= 0")
+        if not 0.0 < self.puncture_drop_fraction <= 1.0:
+            raise ConfigError(f"{name}.puncture_drop_fraction: must be in (0, 1]")
+        return self
+
+
+_AIR, _I, _II, _III = int(Phase.AIR), int(Phase.I), int(Phase.II), int(Phase.III)
+_MEMB, _POST = int(Phase.MEMBRANE_CONTACT), int(Phase.POST_PUNCTURE)
+PHASES = tuple(Phase(i) for i in range(len(Phase)))  # code -> Phase without the enum's lookup
+
+# Parameters (p[...]): the PhaseConfig fields.
+DP_TIP_CONTACT, DP_SHAFT_CONTACT, DP_MEMBRANE_RISE, DP_DROP_FRACTION, DP_RELEASE = 0, 1, 2, 3, 4
+DP_BACKOFF_DWELL, DP_BASELINE_TAU, DP_SMOOTH_TAU, DP_POST_HOLD, DP_AIR_DWELL = 5, 6, 7, 8, 9
+DP_SURFACE_PEAK_MIN, DP_EXIT_TIP, DP_EXIT_DWELL, DP_EXIT_MIN_VEL = 10, 11, 12, 13
+N_DET_P = 14
+_P_FIELDS = ("tip_contact_n", "shaft_contact_n", "membrane_rise_n", "puncture_drop_fraction",
+             "puncture_release_n_per_s", "backoff_dwell_s", "baseline_tau_s", "smooth_tau_s", "post_hold_s",
+             "air_dwell_s", "surface_peak_min_n", "exit_tip_n", "exit_dwell_s", "exit_min_vel_mps")
+# State (s[...]), shared by the tracker and the detector (detectors.py): the phase code; the
+# detector's outputs of the last update (changed 0.0/1.0, EventKind code or 0, confidence); the
+# tracker's smoothed tip/shaft force, cutting baseline, peak and release envelope (N), its
+# timers (s) and the evidence of the last transition (triggering statistic / threshold).
+DS_PHASE, DS_CHANGED, DS_EVENT, DS_CONFIDENCE = 0, 1, 2, 3
+DS_TIP_F, DS_SHAFT_F, DS_BASELINE, DS_PEAK, DS_ENV = 4, 5, 6, 7, 8
+DS_HOLD, DS_LOW, DS_EXIT, DS_EVIDENCE = 9, 10, 11, 12
+N_DET_S = 13
+
+
+def pack_detector(cfg: PhaseConfig) -> np.ndarray:
+    """Params (N_DET_P,) from a validated PhaseConfig (thresholds N, times s, speeds m/s)."""
+    cfg.validate()
+    return np.array([float(getattr(cfg, f)) for f in _P_FIELDS])
+
+
+def new_detector_state() -> np.ndarray:
+    """State (N_DET_S,) in air; `detector_reset` puts it back."""
+    return np.zeros(N_DET_S)
+
+
+@njit
+def detector_reset(p, s):
+    """Air, nothing smoothed, no event."""
+    s[:] = 0.0
+    s[DS_PHASE] = _AIR
+
+
+@njit(inline=True)
+def _inside(ph):
+    return ph == _II or ph == _MEMB or ph == _POST
+
+
+@njit(inline=True)
+def tracker_update(p, s, tip_force_n, shaft_force_n, vel_mps, dt_s):
+    """Feed one sample of measured forces (N) and velocity (m/s, + = insertion); returns the Phase code."""
+    a = dt_s / (dt_s + p[DP_SMOOTH_TAU])
+    tip = s[DS_TIP_F] + a * (tip_force_n - s[DS_TIP_F])
+    shaft = s[DS_SHAFT_F] + a * (abs(shaft_force_n) - s[DS_SHAFT_F])
+    s[DS_TIP_F] = tip
+    s[DS_SHAFT_F] = shaft
+    env = s[DS_ENV] - p[DP_RELEASE] * dt_s
+    env = tip if tip > env else env
+    s[DS_ENV] = env
+    tip_contact = p[DP_TIP_CONTACT]
+    shaft_contact = p[DP_SHAFT_CONTACT]
+    rise = p[DP_MEMBRANE_RISE]
+    advancing = vel_mps > p[DP_EXIT_MIN_VEL]
+    low = tip < 0.5 * tip_contact and shaft < 0.5 * shaft_contact
+    prev = int(s[DS_PHASE])
+    ph = prev
+    if ph == _AIR:
+        if tip > tip_contact:
+            ph = _I
+            s[DS_PEAK] = tip
+            s[DS_EVIDENCE] = tip / tip_contact
+    elif low:
+        s[DS_LOW] += dt_s
+        if s[DS_LOW] >= p[DP_AIR_DWELL]:
+            ph = _AIR
+    elif ph == _I:
+        if tip > s[DS_PEAK]:
+            s[DS_PEAK] = tip
+        peak = s[DS_PEAK]
+        if peak > p[DP_SURFACE_PEAK_MIN] and tip < env - p[DP_DROP_FRACTION] * peak:
+            ph = _POST  # the surface tore: a puncture, then inside
+            s[DS_EVIDENCE] = peak / p[DP_SURFACE_PEAK_MIN]
+            s[DS_BASELINE] = tip
+            s[DS_HOLD] = 0.0
+        elif shaft > shaft_contact:
+            ph = _II
+            s[DS_BASELINE] = tip
+            s[DS_EVIDENCE] = shaft / shaft_contact
+    elif ph == _III:
+        if tip > tip_contact:  # the tip met tissue again
+            ph = _II
+            s[DS_BASELINE] = tip
+            s[DS_EVIDENCE] = tip / tip_contact
+    elif ph == _II:
+        # Frozen while the tip force rises, and while not advancing: cutting stops with the
+        # needle, and a pause must not drag the baseline down (move-pause-move).
+        base = s[DS_BASELINE]
+        if advancing and tip < base + 0.5 * rise:
+            base += dt_s / (dt_s + p[DP_BASELINE_TAU]) * (tip - base)
+            s[DS_BASELINE] = base
+        if tip > base + rise:
+            ph = _MEMB
+            s[DS_PEAK] = tip
+            s[DS_HOLD] = 0.0
+            s[DS_EVIDENCE] = (tip - base) / rise
+    elif ph == _MEMB:
+        if tip > s[DS_PEAK]:
+            s[DS_PEAK] = tip
+        peak = s[DS_PEAK]
+        base = s[DS_BASELINE]
+        # At least the rise threshold: a needle stick-slipping against the membrane makes the
+        # tip force oscillate by ~0.1 N peak to peak (simulated plant under admittance control).
+        drop = p[DP_DROP_FRACTION] * (peak - base)
+        if rise > drop:
+            drop = rise
+        if tip < env - drop:  # a fast fall: the membrane tore
+            ph = _POST
+        elif tip < base + 0.5 * rise and env - tip < 0.25 * drop:
+            # Slowly back to the cutting level (the force follows its envelope) and staying
+            # there longer than a stick-slip cycle: the needle backed off.
+            s[DS_HOLD] += dt_s
+            if s[DS_HOLD] >= p[DP_BACKOFF_DWELL]:
+                ph = _II
+        else:
+            s[DS_HOLD] = 0.0
+        if ph != _MEMB:
+            s[DS_EVIDENCE] = (peak - base) / rise
+            s[DS_HOLD] = 0.0
+    elif ph == _POST:
+        s[DS_HOLD] += dt_s
+        # Back to II only once advancing again: the new cutting baseline needs cutting.
+        if s[DS_HOLD] >= p[DP_POST_HOLD] and advancing:
+            ph = _II
+            s[DS_BASELINE] = tip
+    if _inside(ph) and ph == prev:
+        if tip < p[DP_EXIT_TIP] and shaft > shaft_contact and vel_mps > p[DP_EXIT_MIN_VEL]:
+            s[DS_EXIT] += dt_s
+            if s[DS_EXIT] >= p[DP_EXIT_DWELL]:
+                ph = _III
+                s[DS_EVIDENCE] = shaft / shaft_contact
+        else:
+            s[DS_EXIT] = 0.0
+    else:
+        s[DS_EXIT] = 0.0
+    if ph != prev or not low:
+        s[DS_LOW] = 0.0
+    s[DS_PHASE] = ph
+    return ph
 
 
 class PhaseTracker:
-    __slots__ = ("cfg", "phase", "tip_f", "shaft_f", "baseline", "peak", "env", "hold_s", "low_s", "exit_s",
-                 "evidence")
+    """The tracker alone on its own arrays `p`, `s` (a thin wrapper over `tracker_update`)."""
+
+    __slots__ = ("cfg", "p", "s")
 
     def __init__(self, cfg: PhaseConfig | None = None) -> None:
         self.cfg = cfg or PhaseConfig()
+        self.p = pack_detector(self.cfg)
+        self.s = new_detector_state()
         self.reset()
 
     def reset(self) -> None:
-        self.phase = Phase.AIR
-        self.tip_f = 0.0
-        self.shaft_f = 0.0
-        self.baseline = 0.0
-        self.peak = 0.0
-        self.env = 0.0
-        self.hold_s = 0.0
-        self.low_s = 0.0
-        self.exit_s = 0.0
-        self.evidence = 0.0
+        detector_reset(self.p, self.s)
+
+    @property
+    def phase(self) -> Phase:
+        return PHASES[int(self.s[DS_PHASE])]
+
+    @property
+    def evidence(self) -> float:
+        """The last transition's triggering statistic over its threshold (>= 1 at the trigger)."""
+        return float(self.s[DS_EVIDENCE])
 
     def update(self, tip_force_n: float, shaft_force_n: float, dt_s: float, vel_mps: float = 0.0) -> Phase:
         """Feed one sample of measured forces (N) and velocity (m/s, + = insertion); returns the phase."""
-        c = self.cfg
-        a = dt_s / (dt_s + c.smooth_tau_s)
-        self.tip_f += a * (tip_force_n - self.tip_f)
-        self.shaft_f += a * (abs(shaft_force_n) - self.shaft_f)
-        tip, shaft = self.tip_f, self.shaft_f
-        env = self.env - c.puncture_release_n_per_s * dt_s
-        self.env = env = tip if tip > env else env
-        advancing = vel_mps > c.exit_min_vel_mps
-        ph = self.phase
-        if ph == Phase.AIR:
-            if tip > c.tip_contact_n:
-                ph = Phase.I
-                self.peak = tip
-                self.evidence = tip / c.tip_contact_n
-        elif tip < 0.5 * c.tip_contact_n and shaft < 0.5 * c.shaft_contact_n:
-            self.low_s += dt_s
-            if self.low_s >= c.air_dwell_s:
-                ph = Phase.AIR
-        elif ph == Phase.I:
-            if tip > self.peak:
-                self.peak = tip
-            if self.peak > c.surface_peak_min_n and tip < env - c.puncture_drop_fraction * self.peak:
-                ph = Phase.POST_PUNCTURE  # the surface tore: a puncture, then inside
-                self.evidence = self.peak / c.surface_peak_min_n
-                self.baseline = tip
-                self.hold_s = 0.0
-            elif shaft > c.shaft_contact_n:
-                ph = Phase.II
-                self.baseline = tip
-                self.evidence = shaft / c.shaft_contact_n
-        elif ph == Phase.III:
-            if tip > c.tip_contact_n:  # the tip met tissue again
-                ph = Phase.II
-                self.baseline = tip
-                self.evidence = tip / c.tip_contact_n
-        elif ph == Phase.II:
-            # Frozen while the tip force rises, and while not advancing: cutting stops with the
-            # needle, and a pause must not drag the baseline down (move-pause-move).
-            if advancing and tip < self.baseline + 0.5 * c.membrane_rise_n:
-                self.baseline += dt_s / (dt_s + c.baseline_tau_s) * (tip - self.baseline)
-            if tip > self.baseline + c.membrane_rise_n:
-                ph = Phase.MEMBRANE_CONTACT
-                self.peak = tip
-                self.hold_s = 0.0
-                self.evidence = (tip - self.baseline) / c.membrane_rise_n
-        elif ph == Phase.MEMBRANE_CONTACT:
-            if tip > self.peak:
-                self.peak = tip
-            # At least the contact threshold: a needle stick-slipping against the membrane makes the
-            # tip force oscillate by ~0.1 N peak to peak (simulated plant under admittance control).
-            drop = max(c.puncture_drop_fraction * (self.peak - self.baseline), c.membrane_rise_n)
-            if tip < env - drop:  # a fast fall: the membrane tore
-                ph = Phase.POST_PUNCTURE
-            elif tip < self.baseline + 0.5 * c.membrane_rise_n and env - tip < 0.25 * drop:
-                # Slowly back to the cutting level (the force follows its envelope) and staying
-                # there longer than a stick-slip cycle: the needle backed off.
-                self.hold_s += dt_s
-                if self.hold_s >= c.backoff_dwell_s:
-                    ph = Phase.II
-            else:
-                self.hold_s = 0.0
-            if ph != Phase.MEMBRANE_CONTACT:
-                self.evidence = (self.peak - self.baseline) / c.membrane_rise_n
-                self.hold_s = 0.0
-        elif ph == Phase.POST_PUNCTURE:
-            self.hold_s += dt_s
-            # Back to II only once advancing again: the new cutting baseline needs cutting.
-            if self.hold_s >= c.post_hold_s and advancing:
-                ph = Phase.II
-                self.baseline = tip
-        if ph in _INSIDE and ph == self.phase:
-            if tip < c.exit_tip_n and shaft > c.shaft_contact_n and vel_mps > c.exit_min_vel_mps:
-                self.exit_s += dt_s
-                if self.exit_s >= c.exit_dwell_s:
-                    ph = Phase.III
-                    self.evidence = shaft / c.shaft_contact_n
-            else:
-                self.exit_s = 0.0
-        else:
-            self.exit_s = 0.0
-        if ph != self.phase or not (tip < 0.5 * c.tip_contact_n and shaft < 0.5 * c.shaft_contact_n):
-            self.low_s = 0.0
-        self.phase = ph
-        return ph
+        return PHASES[tracker_update(self.p, self.s, float(tip_force_n), float(shaft_force_n), float(vel_mps),
+                                     float(dt_s))]

@@ -21,23 +21,83 @@ from __future__ import annotations
 import numpy as np
 import scipy.signal
 
+from backend._jit import njit
+
+# Parameters (p[po + ...]): forgetting K, per-step floor (1 - K) p_floor, prior theta.
+RLS_FORGET, RLS_FLOOR, RLS_PRIOR = 0, 1, 2
+N_RLS_P = 3
+# State (s[so + ...]): information P, correlation R, estimate theta = R / P.
+RLS_INFO, RLS_CORR, RLS_THETA = 0, 1, 2
+N_RLS_S = 3
+
+
+def pack_rls(p: np.ndarray, po: int, forget: float, p_floor: float, theta_prior: float = 0.0) -> None:
+    """Write the RLS parameters into p[po:po + N_RLS_P]."""
+    p[po + RLS_FORGET] = forget
+    p[po + RLS_FLOOR] = (1.0 - forget) * p_floor
+    p[po + RLS_PRIOR] = theta_prior
+
+
+@njit
+def rls_reset(p, s, po, so):
+    """Start at the steady-state floor: theta = prior until the regressor says otherwise."""
+    info = p[po + RLS_FLOOR] / (1.0 - p[po + RLS_FORGET])
+    s[so + RLS_INFO] = info
+    s[so + RLS_CORR] = info * p[po + RLS_PRIOR]
+    s[so + RLS_THETA] = p[po + RLS_PRIOR]
+
+
+@njit(inline=True)
+def rls_update(p, s, po, so, x, w):
+    """One sample of regressor x and target w; returns theta (w/x units). Params at p[po:], state at s[so:]."""
+    k = p[po + RLS_FORGET]
+    fl = p[po + RLS_FLOOR]
+    info = k * s[so + RLS_INFO] + x * x + fl
+    corr = k * s[so + RLS_CORR] + x * w + fl * p[po + RLS_PRIOR]
+    th = corr / info
+    s[so + RLS_INFO] = info
+    s[so + RLS_CORR] = corr
+    s[so + RLS_THETA] = th
+    return th
+
 
 class ScalarRLS:
-    """theta estimate of w ~ x * theta. Units: x and w as the caller's; theta in w/x."""
+    """theta estimate of w ~ x * theta. Units: x and w as the caller's; theta in w/x.
 
-    __slots__ = ("forget", "floor", "prior", "p", "r", "theta")
+    A thin wrapper over `rls_update` on its own arrays `rp` (N_RLS_P,) and `rs` (N_RLS_S,).
+    """
+
+    __slots__ = ("rp", "rs")
 
     def __init__(self, forget: float, p_floor: float, theta_prior: float = 0.0) -> None:
-        self.forget = forget
-        self.floor = (1.0 - forget) * p_floor
-        self.prior = theta_prior
+        self.rp = np.zeros(N_RLS_P)
+        pack_rls(self.rp, 0, forget, p_floor, theta_prior)
+        self.rs = np.zeros(N_RLS_S)
         self.reset()
 
     def reset(self) -> None:
-        # Start at the steady-state floor: theta = prior until the regressor says otherwise.
-        self.p = self.floor / (1.0 - self.forget)
-        self.r = self.p * self.prior
-        self.theta = self.prior
+        rls_reset(self.rp, self.rs, 0, 0)
+
+    @property
+    def p(self) -> float:
+        """Information P(n) = 1 / H(n)."""
+        return float(self.rs[RLS_INFO])
+
+    @p.setter
+    def p(self, v: float) -> None:
+        self.rs[RLS_INFO] = v
+
+    @property
+    def r(self) -> float:
+        return float(self.rs[RLS_CORR])
+
+    @r.setter
+    def r(self, v: float) -> None:
+        self.rs[RLS_CORR] = v
+
+    @property
+    def theta(self) -> float:
+        return float(self.rs[RLS_THETA])
 
     @property
     def covariance(self) -> float:
@@ -45,16 +105,14 @@ class ScalarRLS:
         return 1.0 / self.p
 
     def update(self, x: float, w: float) -> float:
-        k = self.forget
-        fl = self.floor
-        self.p = p = k * self.p + x * x + fl
-        self.r = r = k * self.r + x * w + fl * self.prior
-        self.theta = th = r / p
-        return th
+        return rls_update(self.rp, self.rs, 0, 0, float(x), float(w))
 
 
 def rls_offline(forget: float, p_floor: float, x: np.ndarray, w: np.ndarray, theta_prior: float = 0.0) -> np.ndarray:
-    """theta after each sample (n,), identical to `ScalarRLS.update` from reset, for arrays x, w (n,)."""
+    """theta after each sample (n,), equal to `ScalarRLS.update` from reset, for arrays x, w (n,).
+
+    An independent form (two first-order linear filters) to check the step against.
+    """
     fl = (1.0 - forget) * p_floor
     p0 = fl / (1.0 - forget)
     a = [1.0, -forget]

@@ -12,12 +12,21 @@ from __future__ import annotations
 
 import numpy as np
 
+from backend._jit import njit
 from backend.plant import device, sensors
-from backend.plant._jit import njit
+from backend.types import (
+    RD_ACT, RD_APPLIED, RD_DEPTH, RD_HAND, RD_LINK_OK, RD_POS, RD_SEQ, RD_SHAFT, RD_T, RD_TIP, RD_TOTAL,
+    RD_TRUE_FRICTION, RD_TRUE_LAYER, RD_TRUE_MEMBRANE, RD_TRUE_PUNCTURES, RD_TRUE_TIP, RD_VEL,
+)
 
 _step = device.step
 _measure = sensors.measure
 _X_C = device.X_C
+_M_TIP, _M_SHAFT, _M_TOTAL, _M_HAND, _M_ACT, _M_POS, _M_VEL, _M_DEPTH = (
+    sensors.M_TIP, sensors.M_SHAFT, sensors.M_TOTAL, sensors.M_HAND, sensors.M_ACT, sensors.M_POS,
+    sensors.M_VEL, sensors.M_DEPTH)
+_O_TRUE_TIP, _O_TRUE_FRIC, _O_APPLIED, _O_LAYER, _O_MEMB, _O_NPUNCT = (
+    device.O_TRUE_TIP, device.O_TRUE_FRIC, device.O_APPLIED, device.O_LAYER, device.O_MEMB, device.O_NPUNCT)
 
 
 @njit
@@ -25,6 +34,39 @@ def plant_step(dp, ds, tp, ts, out, sp, ss, noise, meas, force_cmd_n, path_pos_m
     """device.step then sensors.measure: `out` gets the beam forces and truth, `meas` the readings."""
     _step(dp, ds, tp, ts, out, force_cmd_n, path_pos_m, path_vel_mps, dt_s)
     _measure(sp, ss, noise, ds[_X_C], out, dt_s, meas)
+
+
+@njit
+def fill_rd(meas, out, rd):
+    """The readings (`meas`) and truth (`out`) of the last plant step into the reading array `rd` (types.RD_*)."""
+    rd[RD_TIP] = meas[_M_TIP]
+    rd[RD_SHAFT] = meas[_M_SHAFT]
+    rd[RD_TOTAL] = meas[_M_TOTAL]
+    rd[RD_HAND] = meas[_M_HAND]
+    rd[RD_ACT] = meas[_M_ACT]
+    rd[RD_POS] = meas[_M_POS]
+    rd[RD_VEL] = meas[_M_VEL]
+    rd[RD_DEPTH] = meas[_M_DEPTH]
+    rd[RD_APPLIED] = out[_O_APPLIED]
+    rd[RD_TRUE_TIP] = out[_O_TRUE_TIP]
+    rd[RD_TRUE_FRICTION] = out[_O_TRUE_FRIC]
+    rd[RD_TRUE_LAYER] = out[_O_LAYER]
+    rd[RD_TRUE_MEMBRANE] = out[_O_MEMB]
+    rd[RD_TRUE_PUNCTURES] = out[_O_NPUNCT]
+    rd[RD_LINK_OK] = 1.0
+
+
+@njit
+def sim_step(dp, ds, tp, ts, out, sp, ss, noise, meas, rd, force_cmd_n, path_pos_m, path_vel_mps, dt_s):
+    """One simulated plant step into the reading array `rd`: sequence and time advance by one sample.
+
+    A non-finite actuator command never reaches the motor (it is applied as 0 N).
+    """
+    fa = force_cmd_n if force_cmd_n - force_cmd_n == 0.0 else 0.0
+    plant_step(dp, ds, tp, ts, out, sp, ss, noise, meas, fa, path_pos_m, path_vel_mps, dt_s)
+    rd[RD_SEQ] += 1.0
+    rd[RD_T] += dt_s
+    fill_rd(meas, out, rd)
 
 
 @njit

@@ -27,7 +27,7 @@ import math
 import numpy as np
 
 from backend.config import DeviceConfig, HandConfig, OperatorConfig, TissueConfig
-from backend.plant._jit import njit
+from backend._jit import njit
 from backend.plant.tissue import friction_step, layer_at, membrane_state, tip_force, update_state
 from backend.plant.tissue import S_NFIB, S_NPUNCT
 

@@ -156,4 +156,8 @@ def make_operator(cfg: OperatorConfig):
         return CyclingOperator(cfg)
     if cfg.policy == "manual":
         return ManualOperator(cfg)
+    if cfg.policy == "virtual":
+        from backend.plant.virtual_operator import VirtualOperator
+
+        return VirtualOperator.from_operator_config(cfg)
     return ConstantOperator(cfg)

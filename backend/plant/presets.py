@@ -141,3 +141,18 @@ def with_membranes(tissue: TissueConfig, depths_m: tuple[float, ...], thickness_
     cfg = dataclasses.replace(tissue, membranes=tuple(dataclasses.replace(tpl, depth_m=d) for d in depths_m))
     cfg.validate()
     return cfg
+
+
+def with_first_membrane(tissue: TissueConfig, depth_m: float, thickness_m: float) -> TissueConfig:
+    """The tissue with its first membrane moved to `depth_m` (m below the surface) and given
+    `thickness_m` (m), scaled as in `with_membranes`; any further membranes are unchanged.
+
+    What a trial condition (membrane depth x thickness) means for a phantom, used both by the
+    trial settings and by the running simulated plant's phantom swap.
+    """
+    if not tissue.membranes:
+        raise ConfigError("tissue.membranes: the preset has no membrane to place")
+    first = with_membranes(dataclasses.replace(tissue, membranes=tissue.membranes[:1]), (depth_m,), thickness_m)
+    cfg = dataclasses.replace(tissue, membranes=first.membranes + tissue.membranes[1:])
+    cfg.validate()
+    return cfg

@@ -15,7 +15,7 @@ import numpy as np
 
 from backend.config import DeviceConfig, TissueConfig
 from backend.plant import device
-from backend.plant._jit import njit
+from backend._jit import njit
 
 NOISE_BLOCK = 8192  # normals drawn per rng call; the stream is the concatenation of such blocks
 

@@ -15,19 +15,27 @@ import numpy as np
 from backend.config import Settings
 from backend.plant import batch, device, sensors, tissue
 from backend.plant.operator import make_operator
-from backend.types import Command, Reading
+from backend.plant.presets import with_first_membrane
+from backend.types import N_RD, RD_DEPTH, RD_HAND, RD_SEQ, RD_T, Command, Reading, rd_to_reading
 
-_plant_step = batch.plant_step
 _X_C, _X_H, _V_H = device.X_C, device.X_H, device.V_H
 
 
 class SimPlant:
-    """Plant protocol implementation for the simulated device (deterministic per seed)."""
+    """Plant protocol implementation for the simulated device (deterministic per seed).
+
+    The last reading lives in the flat array `rd` (backend.types RD_* layout), which the
+    compiled kernel (backend/runtime/compiled.py) advances in place; `reading` is a Reading
+    copied from it on access.
+    """
+
+    simulated = True
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         dev = self.device = settings.device
         self.coaxial = dev.needle == "coaxial"
+        self.tissue_cfg = settings.tissue
         self.tp = tissue.pack_tissue(settings.tissue, device.shaft_offset_m(dev))
         self.ts = tissue.new_state(self.tp)
         self.dp = device.pack_device(dev, settings.hand, settings.tissue, settings.operator)
@@ -36,18 +44,25 @@ class SimPlant:
         self.sp = sensors.pack_sensors(dev, settings.tissue)
         self.ss = np.zeros(sensors.N_SS)
         self.meas = np.zeros(sensors.N_MEAS)
+        self.rd = np.zeros(N_RD)
         self._k = sensors.noise_per_sample(self.sp)
         self.operator = make_operator(settings.operator)
-        self.reading = Reading()
+        self.pressed = False  # True on the step a virtual operator pressed "membrane detected"
+        self._reading = Reading()
         self._rng = np.random.default_rng(settings.loop.seed)
-        self._noise = np.zeros(0)
+        self.noise = np.zeros(0)
         self._noise_left = 0
         self.reset(seed=settings.loop.seed)
+
+    @property
+    def reading(self) -> Reading:
+        """The last reading (a Reading filled from `rd`)."""
+        return rd_to_reading(self.rd, self._reading)
 
     def reset(self, *, seed: int | None = None) -> Reading:
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        self._noise = np.zeros(0)
+        self.noise = np.zeros(0)
         self._noise_left = 0
         self.ss[:] = 0.0
         tissue.reset_state(self.tp, self.ts)
@@ -55,13 +70,12 @@ class SimPlant:
         self.out[:] = 0.0
         self.out[device.O_LAYER] = tissue.LAYER_AIR
         self.operator.reset()
-        self._reserve(1)
-        sensors.measure(self.sp, self.ss, self._noise, self.ds[_X_C], self.out, 0.0, self.meas)
-        r = self.reading
-        r.seq = 0
-        r.t_s = 0.0
-        self._fill(r)
-        return r
+        self.pressed = False
+        self.reserve(1)
+        sensors.measure(self.sp, self.ss, self.noise, self.ds[_X_C], self.out, 0.0, self.meas)
+        self.rd[:] = 0.0
+        batch.fill_rd(self.meas, self.out, self.rd)
+        return self.reading
 
     def close(self) -> None:
         pass
@@ -73,76 +87,69 @@ class SimPlant:
             raise ValueError(f"operator policy {self.settings.operator.policy!r} is not manual")
         set_v(vel_mps)
 
+    def set_membrane(self, depth_m: float, thickness_m: float) -> None:
+        """Swap the phantom for one whose first membrane is at `depth_m` (m below the surface)
+        with `thickness_m` (m) — a trial condition. Only with the tip out of the tissue (the
+        new phantom starts intact); raises ValueError otherwise, ConfigError for a bad value."""
+        if self.out[device.O_LAYER] != tissue.LAYER_AIR or self.rd[RD_DEPTH] >= 0.0:
+            raise ValueError("the phantom can only change with the needle tip out of the tissue")
+        cfg = with_first_membrane(self.settings.tissue, depth_m, thickness_m)
+        tp = tissue.pack_tissue(cfg, device.shaft_offset_m(self.device))
+        ts = tissue.new_state(tp)
+        self.tissue_cfg, self.tp, self.ts = cfg, tp, ts  # swapped together, between samples
+
     @property
     def tip_pos_m(self) -> float:
         """Ground-truth tip position (m, carriage coordinates): encoder-free, for analysis."""
         return float(self.ds[device.X_T])
 
-    def _reserve(self, samples: int) -> None:
+    def reserve(self, samples: int) -> None:
         """Make the noise stream hold `samples` samples' worth ahead of the read index, then claim them."""
         need = self._k * samples
         if self._noise_left < need:
-            rest = self._noise[int(self.ss[sensors.S_NOISE_I]):]
-            self._noise = np.concatenate((rest, sensors.noise_stream(self._rng, need - rest.shape[0])))
+            rest = self.noise[int(self.ss[sensors.S_NOISE_I]):]
+            self.noise = np.concatenate((rest, sensors.noise_stream(self._rng, need - rest.shape[0])))
             self.ss[sensors.S_NOISE_I] = 0.0
-            self._noise_left = self._noise.shape[0]
+            self._noise_left = self.noise.shape[0]
         self._noise_left -= need
 
-    def step(self, command: Command, dt_s: float) -> Reading:
-        r = self.reading
+    def operator_step(self, dt_s: float) -> tuple[float, float]:
+        """The operator's intended hand (position m, velocity m/s) for the next step, from what
+        the hand feels now: the handle force, and (proprioception) where the hand is and how fast
+        it moves. Claims that step's noise. The kernel calls this, then batch.sim_step."""
         ds = self.ds
-        # What the hand feels: the handle force, and (proprioception) where the hand is and how fast it moves.
-        xi, vi = self.operator.update(dt_s, r.hand_force_n, ds.item(_X_H), ds.item(_V_H))
-        fa = command.force_n
-        if not (fa - fa == 0.0):
-            fa = 0.0  # a non-finite command never reaches the motor
+        op = self.operator
+        xi, vi = op.update(dt_s, self.rd.item(RD_HAND), ds.item(_X_H), ds.item(_V_H))
+        self.pressed = getattr(op, "pressed", False)
         if self._noise_left < self._k:
-            self._reserve(1)
+            self.reserve(1)
         else:
             self._noise_left -= self._k
-        _plant_step(self.dp, ds, self.tp, self.ts, self.out, self.sp, self.ss, self._noise, self.meas,
-                    fa, xi, vi, dt_s)
-        r.seq += 1
-        r.t_s += dt_s
-        self._fill(r)
-        return r
+        return xi, vi
+
+    def step(self, command: Command, dt_s: float) -> Reading:
+        xi, vi = self.operator_step(dt_s)
+        batch.sim_step(self.dp, self.ds, self.tp, self.ts, self.out, self.sp, self.ss, self.noise, self.meas,
+                       self.rd, command.force_n, xi, vi, dt_s)
+        return self.reading
 
     def run(self, n: int, force_cmd_n: float, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
         """n steps at a constant actuator command in one compiled loop (the full plant, sensors included).
 
         The same readings as n calls of `step(Command(force_cmd_n), dt_s)` for the same seed,
         for operator policies that ignore what they feel (batch.operator_path). Returns
-        (meas trace n x sensors.N_MEAS, out trace n x device.N_OUT); the Reading holds the last step.
+        (meas trace n x sensors.N_MEAS, out trace n x device.N_OUT); `rd` holds the last step.
         """
         path_pos, path_vel = batch.operator_path(self.operator, n, dt_s)
         fa = force_cmd_n if force_cmd_n - force_cmd_n == 0.0 else 0.0
-        self._reserve(n)
+        self.reserve(n)
         meas_trace, out_trace = np.empty((n, sensors.N_MEAS)), np.empty((n, device.N_OUT))
-        batch.run_steps(self.dp, self.ds, self.tp, self.ts, self.out, self.sp, self.ss, self._noise, self.meas,
+        batch.run_steps(self.dp, self.ds, self.tp, self.ts, self.out, self.sp, self.ss, self.noise, self.meas,
                         fa, path_pos, path_vel, dt_s, meas_trace, out_trace)
-        r = self.reading
-        r.seq += n
-        r.t_s += n * dt_s
-        self._fill(r)
+        self.rd[RD_SEQ] += n
+        self.rd[RD_T] += n * dt_s
+        batch.fill_rd(self.meas, self.out, self.rd)
         return meas_trace, out_trace
-
-    def _fill(self, r: Reading) -> None:
-        tip, shaft, total, hand, act, pos, vel, depth = self.meas.tolist()
-        _, _, _, _, true_tip, true_fr, applied, layer, memb, npunct, _ = self.out.tolist()
-        r.tip_force_n = tip
-        r.shaft_force_n = shaft
-        r.total_force_n = total
-        r.hand_force_n = hand
-        r.actuator_force_n = act
-        r.pos_m = pos
-        r.vel_mps = vel
-        r.tip_depth_m = depth
-        r.applied_force_n = applied
-        r.true_tip_force_n = true_tip
-        r.true_friction_n = true_fr
-        r.true_layer = int(layer)
-        r.true_membrane_state = int(memb)
-        r.true_punctures = int(npunct)
 
 
 TRACE_FIELDS = ("t_s", "pos_m", "tip_depth_m", "tip_force_n", "shaft_force_n", "total_force_n", "hand_force_n",

@@ -18,7 +18,7 @@ import numpy as np
 from backend.config import ConfigError, Settings
 from backend.types import EVENT_DTYPE, SAMPLE_DTYPE, Phase
 
-_CHUNK = 8192
+_EVENTS = 1 << 16  # event ring of one offline trial (a trial has tens to hundreds)
 # Policies that need a person or never end: an offline trial is one insertion instead.
 _OFFLINE_POLICY = {"cycle": "constant", "manual": "constant"}
 SETTLE_S = 3.0  # simulated after the operator's path ends (the hand lags, friction relaxes)
@@ -27,7 +27,7 @@ SETTLE_S = 3.0  # simulated after the operator's path ends (the hand lags, frict
 @dataclasses.dataclass(frozen=True, slots=True)
 class Trial:
     """One offline run: `samples` (SAMPLE_DTYPE rows, one per step), `events` (EVENT_DTYPE),
-    `punctures` (fronts ruptured so far, per step: ground truth not carried by the ring)."""
+    `punctures` (fronts ruptured so far, per step: the ring's `true_punctures` column)."""
 
     settings: Settings
     samples: np.ndarray
@@ -43,35 +43,31 @@ def default_seconds(settings: Settings) -> float:
     return (op.target_pos_m - op.start_pos_m) / op.speed_mps + SETTLE_S
 
 
-def run_trial(settings: Settings, seconds: float) -> Trial:
-    """Run the kernel offline for `seconds` of loop time (deterministic for settings.loop.seed)."""
+def run_trial(settings: Settings, seconds: float, done_hold_s: float | None = None) -> Trial:
+    """Run the kernel offline for `seconds` of loop time (deterministic for settings.loop.seed).
+
+    One compiled call for the whole trial when the operator allows it (Kernel.run); with
+    `done_hold_s` a virtual operator's trial ends that long (s) after it is done."""
     from backend.plant import make_plant
     from backend.runtime.kernel import Kernel
     from backend.runtime.ring import Ring
 
     n = int(round(seconds / settings.loop.dt_s))
-    samples = Ring(memoryview(bytearray(Ring.nbytes(SAMPLE_DTYPE, 2 * _CHUNK))), 0, SAMPLE_DTYPE, 2 * _CHUNK)
-    events = Ring(memoryview(bytearray(Ring.nbytes(EVENT_DTYPE, 4096))), 0, EVENT_DTYPE, 4096)
+    cap = max(n, 1)
+    samples = Ring(memoryview(bytearray(Ring.nbytes(SAMPLE_DTYPE, cap))), 0, SAMPLE_DTYPE, cap)
+    events = Ring(memoryview(bytearray(Ring.nbytes(EVENT_DTYPE, _EVENTS))), 0, EVENT_DTYPE, _EVENTS)
     kernel = Kernel(settings, make_plant("sim", settings), samples, events)
-    out = np.empty(n, dtype=SAMPLE_DTYPE)
-    punct = np.empty(n, dtype=np.int32)
-    ev_parts = []
-    s_cur = e_cur = 0
-    step = kernel.step
-    i = 0
-    while i < n:
-        m = min(_CHUNK, n - i)
-        for j in range(i, i + m):
-            step()
-            punct[j] = kernel.reading.true_punctures
-        rows, s_cur, lost = samples.read(s_cur)
-        evs, e_cur, lost_e = events.read(e_cur)
-        if lost or lost_e:  # pragma: no cover - chunk < ring capacity by construction
-            raise RuntimeError("simulate: ring overrun while draining")
-        out[i:i + m] = rows
-        ev_parts.append(evs)
-        i += m
-    return Trial(settings, out, np.concatenate(ev_parts) if ev_parts else events.rows[:0].copy(), punct)
+    n = kernel.run(n, done_hold_s)
+    evs, _, lost = events.read(0)
+    if lost:
+        raise RuntimeError(f"simulate: more than {_EVENTS} events in one trial")
+    rows = samples.rows[:n]
+    return Trial(settings, rows, evs, rows["true_punctures"])
+
+
+def run_batch(settings: list[Settings], seconds: list[float]) -> list[Trial]:
+    """Many independent trials, each in one compiled call; the same results as running them one by one."""
+    return [run_trial(s, t) for s, t in zip(settings, seconds, strict=True)]
 
 
 def build_settings(args: argparse.Namespace) -> Settings:
@@ -104,13 +100,13 @@ def build_settings(args: argparse.Namespace) -> Settings:
     return s
 
 
-CSV_COLUMNS = tuple(name for name, _ in SAMPLE_DTYPE.descr) + ("true_punctures",)
+CSV_COLUMNS = tuple(name for name, _ in SAMPLE_DTYPE.descr)
 
 
 def write_csv(trial: Trial, path: Path) -> None:
-    """Every ring column plus `true_punctures`; names carry the units (t_s, tip_force_n, ...)."""
+    """Every ring column; names carry the units (t_s, tip_force_n, ...)."""
     s = trial.samples
-    cols = [s[name] for name, _ in SAMPLE_DTYPE.descr] + [trial.punctures]
+    cols = [s[name] for name, _ in SAMPLE_DTYPE.descr]
     fmts = ["%d" if c.dtype.kind in "iu" else "%.9g" for c in cols]
     table = np.empty(len(s), dtype=[(n, c.dtype) for n, c in zip(CSV_COLUMNS, cols)])
     for n, c in zip(CSV_COLUMNS, cols):

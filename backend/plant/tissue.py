@@ -31,7 +31,7 @@ import math
 import numpy as np
 
 from backend.config import TissueConfig
-from backend.plant._jit import njit
+from backend._jit import njit
 
 INTACT, TENTING, RUPTURED = 0, 1, 2
 LAYER_AIR, LAYER_BEYOND = -1, -2  # true_layer codes in front of / behind the block

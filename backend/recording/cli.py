@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sqlite3
 import sys
 from pathlib import Path
 
@@ -44,23 +45,35 @@ def _export(args: argparse.Namespace) -> int:
     from backend.config import RecordingConfig
     from backend.recording.export import ExportError, export
     from backend.recording.mcap_io import RecordingFormatError
-    from backend.recording.store import STORE_FILE, Store
+    from backend.recording.store import STORE_FILE, Store, StoreError
 
     data_dir = RecordingConfig(data_dir=args.data_dir or os.environ.get("NEEDLE_CONSOLE_DATA", "")).data_path
     db = data_dir / STORE_FILE
     if not db.exists():
         print(f"needle-console export: no store at {db}", file=sys.stderr)
         return 2
-    store = Store(db)
+    out = Path(args.out or f"export-{args.session.replace(':', '-')}")
     try:
-        out = Path(args.out or f"export-{args.session.replace(':', '-')}")
+        store = Store(db)
+    except (StoreError, OSError, sqlite3.Error) as exc:
+        print(f"needle-console export: cannot open the store {db}: {exc}", file=sys.stderr)
+        return 2
+    try:
         summary = export(store, args.session, out)
     except (ExportError, RecordingFormatError) as exc:
         print(f"needle-console export: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        print(f"needle-console export: cannot write {out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     finally:
         store.close()
-    print(f"exported {len(summary['recordings'])} recording(s) to {out}/")
+    if "trials" in summary:
+        n = sum(1 for t in summary["trials"] if t["csv"])
+        print(f"exported {n} of {len(summary['trials'])} trial(s) of session {args.session} to {out}/ "
+              "(trialNNN.csv, summary.csv, summary.json)")
+    else:
+        print(f"exported {len(summary['recordings'])} recording(s) to {out}/")
     return 0
 
 
@@ -71,7 +84,8 @@ def register(sub) -> None:
                    "default: the recorded one")
     p.add_argument("--json", default=None, help="also write the report to this file")
     p.set_defaults(func=_replay)
-    p = sub.add_parser("export", help="write one CSV per recording (units in the header) and a summary")
+    p = sub.add_parser("export", help="write one CSV per trial of a session (units in the header) and a session "
+                       "summary; run:N exports every recording of a run")
     p.add_argument("session", help="session id, or run:N for a backend run")
     p.add_argument("--format", choices=("csv",), default="csv")
     p.add_argument("--out", default=None, help="output directory (default export-SESSION)")

@@ -49,6 +49,11 @@ _TO_ROS1 = {
 _FROM_ROS1 = {v: (k[0] if k[0] != "b" else "b", k[1]) for k, v in _TO_ROS1.items()}
 _FIELD_RE = re.compile(r"^([a-z0-9]+)(?:\[(\d+)\])?\s+([A-Za-z_][A-Za-z0-9_]*)$")
 
+# A chunk ends at every flush (the recorder flushes every few ms) and at this size at the latest,
+# so catching up after a stall also leaves the file in small, individually readable pieces:
+# a kill loses at most the chunk in progress (issue 8: 1 MiB chunks lost up to 2.4 s of 5 kHz data).
+CHUNK_BYTES = 16 * 1024
+
 _COMPRESSION = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
 
 
@@ -107,8 +112,7 @@ class RecordingWriter:
                  compression: str = "lz4", opener: Callable[[Path], IO[bytes]] | None = None) -> None:
         self.path = Path(path)
         self._fh = opener(self.path) if opener is not None else open(self.path, "xb")
-        # Chunks end at every flush; the size limit only matters if flushes stop coming.
-        self._w = Writer(self._fh, chunk_size=256 * 1024, compression=_COMPRESSION[compression])
+        self._w = Writer(self._fh, chunk_size=CHUNK_BYTES, compression=_COMPRESSION[compression])
         self._w.start(profile=PROFILE, library=LIBRARY)
         self._dtypes = dict(dtypes)
         self._channels: dict[str, int] = {}
@@ -149,6 +153,9 @@ class RecordingWriter:
             fcntl.flock(self._fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except (AttributeError, OSError, ValueError):
             pass  # an injected file layer without a descriptor
+
+    def fileno(self) -> int:
+        return self._fh.fileno()
 
     def fsync(self) -> None:
         self._fh.flush()

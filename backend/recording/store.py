@@ -7,8 +7,9 @@ EVENT_DTYPE (new dtype fields become new columns on the next open).
 
 Tables (issue 7 fills sessions/conditions/trials/scores; the recorder fills the rest):
 - runs: one row per backend start (configuration JSON without tokens, version).
-- recordings: one MCAP file each (per run now; per trial once trials exist), with status
-  open/closed/recovered/faulted and sample counts.
+- recordings: one MCAP file each: the run's (samples outside trials) and one per trial
+  (session_id, trial_index set; trials.recording_id points to it), with status
+  open/closed/recovered/faulted/unrecoverable and sample counts.
 - events, presses, alarms: everything the loop emitted, keyed by (run_id, event seq).
 - audit: who did what: role, command, cmd_id, result, with its own sequence number.
 """
@@ -228,7 +229,7 @@ class Store:
         # executescript commits on its own, so it runs outside a transaction of ours.
         self._db.executescript(_TABLES)
         self._ensure_events_table()
-        with self._tx() as cur:
+        with self.transaction() as cur:
             cur.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
         self._event_sql = (f"INSERT OR IGNORE INTO events (run_id, {', '.join(self._event_names)}) "
                            f"VALUES (?{', ?' * len(self._event_names)})")
@@ -243,7 +244,9 @@ class Store:
             if n not in have:  # a column added to EVENT_DTYPE since this file was made
                 self._db.execute(f"ALTER TABLE events ADD COLUMN {n} {t} NOT NULL DEFAULT 0")
 
-    class _Tx:
+    class Transaction:
+        """`with store.transaction() as cur:` — one write transaction (see `Store.transaction`)."""
+
         def __init__(self, store: "Store") -> None:
             self.store = store
 
@@ -273,8 +276,17 @@ class Store:
             finally:
                 self.store._lock.release()
 
-    def _tx(self) -> "Store._Tx":
-        return Store._Tx(self)
+    def transaction(self) -> "Store.Transaction":
+        """A write transaction for callers that fill tables themselves (backend/trials/persist.py).
+
+        `with store.transaction() as cur: cur.execute(...)` takes the store's lock (the one
+        connection is shared between threads) and `BEGIN IMMEDIATE`; leaving the block normally
+        COMMITs (WAL, synchronous=FULL: on disk when the block ends), an exception ROLLs BACK.
+        Any sqlite3 error, from a statement or from the commit, comes out as StoreError and
+        nothing of the block is kept; other exceptions propagate unchanged after the rollback.
+        Not re-entrant: do not call store methods inside the block (they take the same lock).
+        """
+        return Store.Transaction(self)
 
     def close(self) -> None:
         with self._lock:
@@ -290,18 +302,18 @@ class Store:
 
     # -- runs and recordings ------------------------------------------------------------
     def begin_run(self, wall_s: float, version: str, configuration: str, shm_name: str = "", pid: int = 0) -> int:
-        with self._tx() as cur:
+        with self.transaction() as cur:
             cur.execute("INSERT INTO runs (started_wall_s, version, configuration, shm_name, pid) VALUES (?,?,?,?,?)",
                         (wall_s, version, configuration, shm_name, pid))
             return int(cur.lastrowid)
 
     def end_run(self, run_id: int, wall_s: float) -> None:
-        with self._tx() as cur:
+        with self.transaction() as cur:
             cur.execute("UPDATE runs SET ended_wall_s=? WHERE id=?", (wall_s, run_id))
 
     def open_recording(self, run_id: int, path: str, wall_s: float, session_id: str | None = None,
                        trial_index: int | None = None) -> int:
-        with self._tx() as cur:
+        with self.transaction() as cur:
             cur.execute("INSERT INTO recordings (run_id, session_id, trial_index, path, status, started_wall_s) "
                         "VALUES (?,?,?,?,'open',?)", (run_id, session_id, trial_index, path, wall_s))
             return int(cur.lastrowid)
@@ -319,7 +331,7 @@ class Store:
                 vals.append(v)
         if not sets:
             return
-        with self._tx() as cur:
+        with self.transaction() as cur:
             cur.execute(f"UPDATE recordings SET {', '.join(sets)} WHERE id=?", (*vals, rec_id))
 
     def recordings(self, status: str | None = None) -> list[dict]:
@@ -354,7 +366,7 @@ class Store:
         """Commit event rows (EVENT_DTYPE) and their press/alarm rows; repeats are ignored."""
         if len(rows) == 0:
             return
-        with self._tx() as cur:
+        with self.transaction() as cur:
             for row in rows:
                 self._insert_event(cur, run_id, row)
 
@@ -364,7 +376,7 @@ class Store:
 
         Returns the audit sequence number. Raises StoreError if nothing could be committed.
         """
-        with self._tx() as cur:
+        with self.transaction() as cur:
             if event is not None:
                 self._insert_event(cur, run_id, event)
             cur.execute("INSERT INTO audit (run_id, wall_s, role, command, cmd_id, result, event_seq, detail) "

@@ -1,8 +1,10 @@
 """One step of the pipeline: plant -> safety -> controller -> phase tracker/detectors -> friction estimator -> ring.
 
-Used by the live loop (which passes the measured lag) and by offline runs (lag 0). The
-kernel owns the only Command object; commands from outside are applied between samples
-through `apply`. No clock, no I/O besides writing the telemetry rings.
+Used by the live loop (which passes the measured lag) and by offline runs (lag 0). The step
+itself is compiled (runtime/compiled.py: one implementation shared with `simulate`, `evaluate`
+and studies); this class holds the components' arrays, calls it once per sample and applies
+commands from outside between samples through `apply`. No clock, no I/O besides writing
+the telemetry rings.
 """
 
 from __future__ import annotations
@@ -10,15 +12,24 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from backend.config import Settings
+import numpy as np
+
+from backend.config import ConfigError, Settings
 from backend.control.admittance import AdmittanceController
 from backend.control.safety import SafetySupervisor, SafetyTransitionError
 from backend.control.stability import StabilityError, make_guard, max_stable_alpha
 from backend.estimation.detectors import InsertionDetector
 from backend.estimation.friction import EstimatorConfig, FrictionEstimator
 from backend.plant.base import Plant
+from backend.plant.batch import FEEDBACK_FREE_POLICIES, operator_path
+from backend.plant.virtual_operator import VirtualOperator
+from backend.runtime import compiled
+from backend.runtime.compiled import KC_CMD, KC_EVSEQ, KC_N, KC_PHASE, KC_PRESSES
 from backend.runtime.ring import Ring
-from backend.types import ALARM_PRIORITY, AlarmCode, Command, EventKind, FeedbackMode, RejectReason, SafetyState
+from backend.types import (
+    ALARM_PRIORITY, N_RD, RD_DEPTH, RD_POS, RD_T, AlarmCode, Command, EventKind, FeedbackMode, Reading,
+    RejectReason, SafetyState, reading_to_rd,
+)
 
 # Command kinds sent through the loop's queue as (kind, cmd_id, value_a, value_b).
 CMD_PRESS = "press"
@@ -29,9 +40,14 @@ CMD_ESTOP = "estop"
 CMD_ACK = "ack"
 CMD_ALARM = "alarm"  # value_a = AlarmCode raised outside the loop (recorder faults) -> safe state
 CMD_OPERATOR = "operator"  # value_a = intended hand velocity (m/s) for the manual operator policy
+# value_a = membrane depth below the surface (m), value_b = membrane thickness (m): the simulated
+# phantom for a trial condition; answered by EventKind.PHANTOM, or REJECTED (NOT_SIMULATED) on other plants.
+CMD_PHANTOM = "phantom"
 
 
 class Kernel:
+    """The live pipeline around one plant; `step` is one compiled call per sample."""
+
     def __init__(self, settings: Settings, plant: Plant, samples: Ring, events: Ring,
                  estimator: EstimatorConfig | None = None) -> None:
         self.settings = settings
@@ -45,62 +61,101 @@ class Kernel:
         self.ctrl_cfg = settings.controller  # the gains in use (changed by CMD_CONTROL), for the guard
         self.detector = InsertionDetector()
         self.estimator = FrictionEstimator(estimator or EstimatorConfig(), self.dt_s)
-        self.cmd = Command(0.0)
-        self.n = samples.head  # samples written so far (continue a ring after restart)
-        self.event_seq = events.head
-        self.reading = plant.reset(seed=settings.loop.seed)
-        self.ctrl.reset(self.reading.pos_m)
-        self.phase = self.detector.phase
-        self.presses = 0
+        self.cmd = Command(0.0)  # what a Python plant is given; the compiled step keeps kc[KC_CMD]
+        # Continue rings that already hold rows (a restart keeps sequence numbers increasing).
+        self.kc = compiled.new_counters(samples.head, events.head)
+        self._reading = plant.reset(seed=settings.loop.seed)
+        self._sim = getattr(plant, "simulated", False) and hasattr(plant, "operator_step")
+        self.rd = plant.rd if self._sim else reading_to_rd(self._reading, np.zeros(N_RD))
+        self.ctrl.reset(self._reading.pos_m)
+        self.kc[KC_PHASE] = self.detector.phase
+
+    # Counters live in kc (shared with the compiled step); these read them.
+    @property
+    def n(self) -> int:
+        """Samples written so far."""
+        return int(self.kc[KC_N])
+
+    @property
+    def event_seq(self) -> int:
+        return int(self.kc[KC_EVSEQ])
+
+    @property
+    def presses(self) -> int:
+        return int(self.kc[KC_PRESSES])
+
+    @property
+    def phase(self) -> int:
+        """The phase last published (backend.types.Phase value)."""
+        return int(self.kc[KC_PHASE])
+
+    @property
+    def reading(self) -> Reading:
+        """The last reading (for a simulated plant, copied from its reading array on access)."""
+        return self.plant.reading if self._sim else self._reading
 
     def emit(self, kind: int, code: int = 0, value: float = 0.0, cmd_id: int = 0) -> None:
-        r = self.reading
-        self.event_seq += 1
-        self.events.write((self.event_seq, kind, code, r.t_s, self.n, r.pos_m, r.tip_depth_m, value, cmd_id))
+        rd = self.rd
+        seq = int(self.kc[KC_EVSEQ]) + 1
+        self.kc[KC_EVSEQ] = seq
+        self.events.write((seq, kind, code, float(rd[RD_T]), self.n, float(rd[RD_POS]), float(rd[RD_DEPTH]),
+                           value, cmd_id))
 
     def step(self, lag_s: float = 0.0) -> None:
         dt = self.dt_s
-        r = self.plant.step(self.cmd, dt)
-        self.reading = r
-        safety = self.safety
-        new_alarm = safety.check(r, lag_s)
-        if new_alarm:
-            self.emit(EventKind.ALARM, new_alarm, ALARM_PRIORITY.get(new_alarm, 3))
-        ctrl = self.ctrl
-        if safety.state == SafetyState.NORMAL:
-            f = ctrl.update(r.hand_force_n, r.tip_force_n, r.shaft_force_n, r.pos_m, dt)
+        s, c, d, e = self.safety, self.ctrl, self.detector, self.estimator
+        samples, events = self.samples, self.events
+        if self._sim:
+            p = self.plant
+            xi, vi = p.operator_step(dt)
+            compiled.sim_pipeline_step(
+                p.dp, p.ds, p.tp, p.ts, p.out, p.sp, p.ss, p.noise, p.meas, p.rd, xi, vi,
+                s.p, s.s, c.p, c.s, d.p, d.s, e.p, e.s, self.kc,
+                samples.rows, samples.head_array, events.rows, events.head_array, lag_s, dt)
+            if p.pressed:  # a virtual operator pressed "membrane detected"
+                compiled.press(events.rows, events.head_array, self.kc, self.rd, 0)
         else:
-            f = 0.0
-            if math.isfinite(r.pos_m):
-                ctrl.reset(r.pos_m)  # restart from where the needle is once acknowledged
-        self.cmd.force_n = safety.limit(f, r)
-        if safety.limit_alarm:  # medium-priority warning: a stroke/velocity limit acted on the command
-            self.emit(EventKind.ALARM, safety.limit_alarm, ALARM_PRIORITY[safety.limit_alarm])
-        det = self.detector
-        ev = det.update(r.tip_force_n, r.shaft_force_n, r.vel_mps, dt)
-        ph = det.phase
-        est = self.estimator
-        # The estimator sees only what a conventional needle's base sensor reads: the total force.
-        est_f = est.step(r.total_force_n, r.tip_depth_m, ph)
-        self.n += 1
-        if det.changed:
-            self.phase = ph
-            self.emit(EventKind.PHASE, ph)
-            if ev:
-                self.emit(ev, ph, det.confidence)
-        self.samples.write((
-            self.n, r.t_s, r.pos_m, r.vel_mps, r.tip_depth_m, r.tip_force_n, r.shaft_force_n,
-            r.hand_force_n, r.actuator_force_n, self.cmd.force_n, ctrl.x_d_m, ph, safety.state,
-            ctrl.mode, ctrl.alpha, r.true_tip_force_n, r.true_friction_n, r.true_layer,
-            r.true_membrane_state, est_f, est.tip_force_n, est.disturbance_n, est.param_n_per_m2,
-            est_f - r.shaft_force_n, r.total_force_n,
-        ))
+            self.cmd.force_n = self.kc[KC_CMD]
+            r = self._reading = self.plant.step(self.cmd, dt)
+            reading_to_rd(r, self.rd)
+            compiled.pipeline_step(
+                self.rd, s.p, s.s, c.p, c.s, d.p, d.s, e.p, e.s, self.kc,
+                samples.rows, samples.head_array, events.rows, events.head_array, lag_s, dt)
+
+    def run(self, n: int, done_hold_s: float | None = None) -> int:
+        """n steps offline (lag 0), in one compiled call when the simulated operator allows it:
+        a path that ignores what it feels (plant/batch.operator_path) or a virtual operator
+        (plant/virtual_operator.py). Other operators (and other plants) step one by one.
+        Identical results to n calls of `step()`. With `done_hold_s` (s), a virtual operator's
+        run ends early once it has been done (withdrawn, holding) that long. Returns the steps run."""
+        p = self.plant
+        op = getattr(p, "operator", None)
+        s, c, d, e = self.safety, self.ctrl, self.detector, self.estimator
+        samples, events, dt = self.samples, self.events, self.dt_s
+        if self._sim and isinstance(op, VirtualOperator):
+            p.reserve(n)
+            ran = compiled.run_virtual(p.dp, p.ds, p.tp, p.ts, p.out, p.sp, p.ss, p.noise, p.meas, p.rd, op.p, op.s,
+                                       n, s.p, s.s, c.p, c.s, d.p, d.s, e.p, e.s, self.kc,
+                                       samples.rows, samples.head_array, events.rows, events.head_array, dt,
+                                       -1.0 if done_hold_s is None else float(done_hold_s))
+            op.pressed = p.pressed = False
+            return ran
+        elif self._sim and p.settings.operator.policy in FEEDBACK_FREE_POLICIES:
+            path_pos, path_vel = operator_path(op, n, dt)
+            p.reserve(n)
+            compiled.run_path(p.dp, p.ds, p.tp, p.ts, p.out, p.sp, p.ss, p.noise, p.meas, p.rd, path_pos, path_vel,
+                              s.p, s.s, c.p, c.s, d.p, d.s, e.p, e.s, self.kc,
+                              samples.rows, samples.head_array, events.rows, events.head_array, dt)
+        else:
+            step = self.step
+            for _ in range(n):
+                step()
+        return n
 
     def apply(self, kind: str, cmd_id: int, value_a: float = 0.0, value_b: float = 0.0, *more: float) -> None:
         """Apply one command between samples; every command answers with an event carrying cmd_id."""
         if kind == CMD_PRESS:
-            self.presses += 1
-            self.emit(EventKind.PRESS, 0, float(self.presses), cmd_id)
+            compiled.press(self.events.rows, self.events.head_array, self.kc, self.rd, int(cmd_id))
         elif kind == CMD_CONTROL:
             alpha = float(value_b)
             if not (math.isfinite(alpha) and 1.0 <= alpha <= 40.0) or int(value_a) not in MODE_VALUES:
@@ -170,5 +225,16 @@ class Kernel:
                 self.emit(EventKind.REJECTED, RejectReason.NOT_MANUAL, 0.0, cmd_id)
                 return
             self.emit(EventKind.OPERATOR, 0, vel, cmd_id)
+        elif kind == CMD_PHANTOM:
+            set_membrane = getattr(self.plant, "set_membrane", None)
+            if set_membrane is None:
+                self.emit(EventKind.REJECTED, RejectReason.NOT_SIMULATED, 0.0, cmd_id)
+                return
+            try:
+                set_membrane(float(value_a), float(value_b))
+            except (ValueError, ConfigError):  # tip in tissue, or a depth/thickness the phantom cannot take
+                self.emit(EventKind.REJECTED, RejectReason.INVALID_VALUE, 0.0, cmd_id)
+                return
+            self.emit(EventKind.PHANTOM, 0, float(value_a), cmd_id)
         else:
             self.emit(EventKind.REJECTED, RejectReason.UNKNOWN_COMMAND, 0.0, cmd_id)

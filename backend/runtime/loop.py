@@ -1,30 +1,45 @@
 """The real-time loop process: fixed-dt catch-up stepping of the kernel, commands between samples.
 
-Catch-up pacing (simulated plant): wake about every `wake_period_s`, run every step whose
-due time has passed, at fixed dt; lag = wall time at the step - the step's due time. The
-loop only writes the shared-memory rings; it never blocks on the web side. It exits on a
-"stop" command or when its parent process dies (no orphans).
+Catch-up pacing (simulated plant): wake every `wake_period_s` on a grid of step due times
+(backend/runtime/pacing.py), run every step whose due time has passed, at fixed dt; lag =
+wall time at the step - the step's due time. Pinned to one CPU, at SCHED_FIFO with
+sleep-then-spin wakes when the OS permits (a warning otherwise). The loop only writes the
+shared-memory rings; it never blocks on the web side. It exits on a "stop" command or when
+its parent process dies (no orphans).
 """
 
 from __future__ import annotations
 
 import gc
+import json
+import math
 import multiprocessing as mp
 import os
 import queue
 import signal
 import sys
+import threading
+from dataclasses import dataclass
+from resource import RUSAGE_THREAD, getrusage
 
 import numpy as np
 
 from backend.clock import MonotonicClock, wall_time_s
-from backend.config import Settings
+from backend.config import LoopConfig, Settings
 from backend.plant import make_plant
 from backend.plant.replay import ReplayEnd, ReplayPlant
 from backend.runtime.kernel import Kernel
-from backend.runtime.pacing import Pacer, PacingError
+from backend.runtime.pacing import Pacer, PacingError, WakeTrace
+from backend.runtime.priority import raise_priority
 from backend.runtime.ring import Ring, Stat, Telemetry
-from backend.types import EventKind, LoopStats, RejectReason, ReplayStatus
+from backend.types import (
+    EVENT_DTYPE,
+    SAMPLE_DTYPE,
+    EventKind,
+    LoopStats,
+    RejectReason,
+    ReplayStatus,
+)
 
 CMD_STOP = "stop"
 # Replay runs only: value_a = speed (NaN = unchanged), value_b = 1 pause / 0 resume (NaN = unchanged).
@@ -38,13 +53,23 @@ class LoopStartError(RuntimeError):
     """The loop process did not come up."""
 
 
+def _percentiles(values: np.ndarray, scratch: np.ndarray) -> tuple[float, float]:
+    """(p50, p99) of `values` (shape (n,), n >= 1) by nearest rank, partitioning a copy in
+    `scratch` (shape >= (n,)): one partial sort instead of np.percentile's two, since this runs
+    inside the loop every 0.1 s."""
+    n = values.shape[0]
+    w = scratch[:n]
+    w[:] = values
+    k50, k99 = (n - 1) // 2, min(n - 1, int(round(0.99 * (n - 1))))
+    w.partition((k50, k99))
+    return float(w[k50]), float(w[k99])
+
+
 def _publish_stats(stats: np.ndarray, now_s: float, kernel: Kernel, steps_due: int, lags: np.ndarray,
-                   costs: np.ndarray, filled: int, overruns: int, lag_max_s: float) -> None:
+                   costs: np.ndarray, scratch: np.ndarray, filled: int, overruns: int, lag_max_s: float) -> None:
     if filled:
-        lw = lags[:filled]
-        cw = costs[:filled]
-        p50, p99 = np.percentile(lw, (50.0, 99.0))
-        c50, c99 = np.percentile(cw, (50.0, 99.0))
+        p50, p99 = _percentiles(lags[:filled], scratch)
+        c50, c99 = _percentiles(costs[:filled], scratch)
         stats[Stat.LAG_P50_S] = p50
         stats[Stat.LAG_P99_S] = p99
         stats[Stat.STEP_US_MEDIAN] = c50 * 1e6
@@ -62,27 +87,126 @@ LOOP_FIFO_PRIORITY = 10
 LOOP_NICE = -10
 
 
-def _raise_priority() -> str:
+@dataclass(frozen=True, slots=True)
+class RealTime:
+    """What the OS granted the loop process: SCHED_FIFO or not, the CPU it is pinned to (None =
+    not pinned) and whether it spins before a wake (only at FIFO: spinning at normal priority
+    would burn a shared core for nothing, since the process can still be preempted)."""
+
+    fifo: bool
+    cpu: int | None
+    spin: bool
+    warnings: tuple[str, ...]
+
+
+def _real_time(cfg: LoopConfig) -> RealTime:
     """Give the loop process CPU precedence over the web side and the display (same machine).
 
-    SCHED_FIFO when permitted (root or CAP_SYS_NICE); else a lower niceness; else normal
-    priority with a warning. The loop sleeps every wake, so FIFO cannot starve the machine.
+    Pinned to one CPU (`cfg.cpu` among those allowed), so the scheduler never migrates it and
+    its caches stay warm; SCHED_FIFO when permitted (root or CAP_SYS_NICE), else a lower
+    niceness, else normal priority. Each refusal is printed as a warning. The loop sleeps
+    every wake, so FIFO cannot starve the machine.
     """
+    warnings: list[str] = []
+    cpu = None
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(LOOP_FIFO_PRIORITY))
-        return f"loop process priority: SCHED_FIFO {LOOP_FIFO_PRIORITY}"
-    except (PermissionError, OSError, AttributeError):
+        allowed = sorted(os.sched_getaffinity(0))
+        if cfg.cpu is not None:
+            want = allowed[cfg.cpu]
+            os.sched_setaffinity(0, {want})
+            cpu = want
+    except IndexError:
+        warnings.append(f"loop not pinned: loop.cpu={cfg.cpu} but only {len(allowed)} CPUs are allowed")
+    except (PermissionError, OSError, AttributeError) as exc:
+        warnings.append(f"loop not pinned to a CPU ({exc})")
+    fifo, got = raise_priority(LOOP_FIFO_PRIORITY, LOOP_NICE)
+    if got is not None:
+        warnings.append(f"loop process priority: {got}; no spin before wakes")
+    for w in warnings:
+        print(f"needle-console: warning: {w}", file=sys.stderr, flush=True)
+    return RealTime(fifo=fifo, cpu=cpu, spin=fifo and cfg.spin_s > 0.0, warnings=tuple(warnings))
+
+
+def sleep_until(clock: MonotonicClock, deadline_s: float, spin_s: float) -> None:
+    """Sleep until `spin_s` before `deadline_s` (monotonic s), then spin on the clock until it.
+
+    The OS wakes a sleeper late by its timer slack and scheduling latency; spinning the last
+    `spin_s` takes that lateness out of the wake, at the price of `spin_s` of CPU per wake.
+    """
+    rest = deadline_s - clock.now_s() - spin_s
+    if rest > 0.0:
+        clock.sleep_s(rest)
+    if spin_s > 0.0:
+        now = clock.now_s
+        while now() < deadline_s:
+            pass
+
+
+# The loop sleeps at least this long per wake, even when behind, so a loop that cannot keep up
+# (a replay at a speed the machine cannot reach) still yields its CPU between batches.
+MIN_SLEEP_S = 0.00005
+TRACE_PERIOD_S = 1.0
+
+
+def _open_schedstat() -> int:
+    """This thread's /proc schedstat (cpu time, run-queue wait, timeslices; ns), or -1."""
+    try:
+        return os.open(f"/proc/self/task/{threading.get_native_id()}/schedstat", os.O_RDONLY)
+    except OSError:
+        return -1
+
+
+def _run_delay_s(fd: int) -> float:
+    """Seconds this thread has waited on a run queue (runnable, not running); NaN without schedstat."""
+    if fd < 0:
+        return math.nan
+    try:
+        return int(os.pread(fd, 128, 0).split()[1]) * 1e-9
+    except (OSError, IndexError, ValueError):
+        return math.nan
+
+
+def _steal_s(cpu: int | None) -> float:
+    """Seconds the hypervisor has stolen from `cpu` (/proc/stat, 10 ms resolution); NaN if unknown."""
+    if cpu is None:
+        return math.nan
+    try:
+        with open("/proc/stat") as f:
+            for line in f:
+                if line.startswith(f"cpu{cpu} "):
+                    return int(line.split()[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
         pass
+    return math.nan
+
+
+def _write_trace(path: str, rt: RealTime, trace: WakeTrace, steps: int, due: int) -> None:
+    """Atomically rewrite the debug trace JSON (only when `loop.trace_path` is set)."""
+    doc = {"pid": os.getpid(), "fifo": rt.fifo, "cpu": rt.cpu, "spin": rt.spin, "warnings": list(rt.warnings),
+           "steps_run": steps, "steps_due": due, **trace.summary()}
+    tmp = f"{path}.{os.getpid()}.tmp"
     try:
-        os.setpriority(os.PRIO_PROCESS, 0, LOOP_NICE)
-        msg = f"loop process priority: nice {LOOP_NICE} (SCHED_FIFO not permitted)"
-    except (PermissionError, OSError) as exc:
-        msg = f"loop process priority: normal (neither SCHED_FIFO nor nice {LOOP_NICE} permitted: {exc})"
-    print(f"needle-console: warning: {msg}", file=sys.stderr, flush=True)
-    return msg
+        with open(tmp, "w") as f:
+            json.dump(doc, f)
+        os.replace(tmp, path)
+    except OSError as exc:  # a debug aid must never stop the loop
+        print(f"needle-console: warning: loop trace not written to {path}: {exc}", file=sys.stderr, flush=True)
 
 
 WARM_UP_STEPS = 20
+
+
+def private_kernel(settings: Settings, sample_rows: int = 4096) -> Kernel:
+    """A kernel on its own plant and private (non-shared) rings, for warm-up and measurements
+    off the live loop; the caller closes `kernel.plant`."""
+    samples = Ring(memoryview(bytearray(Ring.nbytes(SAMPLE_DTYPE, sample_rows))), 0, SAMPLE_DTYPE, sample_rows)
+    events = Ring(memoryview(bytearray(Ring.nbytes(EVENT_DTYPE, 256))), 0, EVENT_DTYPE, 256)
+    plant = make_plant(settings.plant, settings)
+    try:
+        return Kernel(settings, plant, samples, events)
+    except BaseException:
+        plant.close()
+        raise
 
 
 def _warm_up(settings: Settings) -> None:
@@ -90,20 +214,14 @@ def _warm_up(settings: Settings) -> None:
     function is compiled, or loaded from numba's cache, before the clock starts and before the
     process gets real-time priority: a first-call compile inside the loop would stall it for
     seconds (and, at SCHED_FIFO, hog a core while doing so)."""
-    from backend.types import EVENT_DTYPE, SAMPLE_DTYPE
-
-    n = WARM_UP_STEPS + 1
-    samples = Ring(memoryview(bytearray(Ring.nbytes(SAMPLE_DTYPE, 4096))), 0, SAMPLE_DTYPE, 4096)
-    events = Ring(memoryview(bytearray(Ring.nbytes(EVENT_DTYPE, 256))), 0, EVENT_DTYPE, 256)
-    plant = make_plant(settings.plant, settings)
+    kernel = private_kernel(settings)
     try:
-        kernel = Kernel(settings, plant, samples, events)
-        for _ in range(n):
+        for _ in range(WARM_UP_STEPS + 1):
             kernel.step()
     except ReplayEnd:
         pass
     finally:
-        plant.close()
+        kernel.plant.close()
 
 
 def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp.Event") -> None:
@@ -111,8 +229,8 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
     # The parent owns shutdown: Ctrl-C in a terminal reaches the whole process group.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _warm_up(settings)
-    _raise_priority()
     cfg = settings.loop
+    rt = _real_time(cfg)
     tele = Telemetry.attach(shm_name, cfg.ring_samples, cfg.ring_events)
     plant = make_plant(settings.plant, settings)
     kernel = Kernel(settings, plant, tele.samples, tele.events)
@@ -122,11 +240,14 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
     window = cfg.stats_window_steps
     lags = np.zeros(window)
     costs = np.zeros(window)
+    scratch = np.zeros(window)
     filled = 0
     wi = 0
     overruns = 0
     lag_max = 0.0
     overrun_lag = settings.safety.overrun_lag_s
+    wake_steps = max(1, int(round(cfg.wake_period_s / dt)))
+    spin_s = cfg.spin_s if rt.spin else 0.0
     # A replay feeds the kernel lag 0 (the recording's own timing is what it was, as offline
     # replay does); its pacing lag still reaches the statistics.
     replay = isinstance(plant, ReplayPlant)
@@ -136,33 +257,62 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
     # looks before `ready`) and the statistics code path.
     tele.samples.rows[:] = np.zeros(1, dtype=tele.samples.rows.dtype)
     tele.events.rows[:] = np.zeros(1, dtype=tele.events.rows.dtype)
-    np.percentile(lags[:16], (50.0, 99.0))
-    # The step allocates only floats (no reference cycles): keep the collector from pausing it.
+    _publish_stats(stats, 0.0, kernel, 0, lags, costs, scratch, 16, 0, 0.0)
+    # The step allocates only floats and one tuple (no reference cycles); measured
+    # (benchmarks/loop.py, "gc"), it triggers no collection even with the collector on, so this
+    # only keeps a collection (and a scan of the start-up heap) out of the command path.
     gc.collect()
     gc.freeze()
     gc.disable()
 
     t0 = clock.now_s()
     pacer = Pacer(dt, t0, max_backlog_s=REPLAY_MAX_BACKLOG_S if replay else None)
+    trace = WakeTrace(t0)
     stats[Stat.PID] = os.getpid()
     stats[Stat.STARTED_WALL_S] = t0
     stats[Stat.EPOCH_WALL_S] = wall_time_s() - (clock.now_s() - t0)
     stats[Stat.RUNNING] = 1.0
     kernel.emit(EventKind.LOOP_STARTED)
-    _publish_stats(stats, t0, kernel, 0, lags, costs, 0, 0, 0.0)
+    _publish_stats(stats, t0, kernel, 0, lags, costs, scratch, 0, 0, 0.0)
     ready.set()
     steps = 0
+    due = 0
     next_stats = t0 + 0.1
     next_parent_check = t0 + 0.2
+    next_trace = t0 + TRACE_PERIOD_S if cfg.trace_path else math.inf
+    planned = t0
+    last_command = ""
+    # Stall context costs two system calls per wake: only when tracing.
+    tracing = bool(cfg.trace_path)
+    ru_slept = getrusage(RUSAGE_THREAD)
+    sched_fd = _open_schedstat() if tracing else -1
+    delay_slept = _run_delay_s(sched_fd)
+    steal_traced = _steal_s(rt.cpu) if tracing else math.nan
     now_fn = clock.now_s
     try:
         while True:
+            woke = now_fn()
+            if tracing and woke - planned > trace.stall_s:
+                # What the OS did to this thread while it slept past its wake (a stall's cause):
+                # run-queue wait = runnable but another task had the CPU; none = the CPU itself
+                # was away (interrupts, or the hypervisor running another guest: steal).
+                ru = getrusage(RUSAGE_THREAD)
+                trace.wake(woke, planned, minor_faults=ru.ru_minflt - ru_slept.ru_minflt,
+                           major_faults=ru.ru_majflt - ru_slept.ru_majflt,
+                           runqueue_wait_ms=round((_run_delay_s(sched_fd) - delay_slept) * 1e3, 3),
+                           cpu_steal_ms_since_trace=round((_steal_s(rt.cpu) - steal_traced) * 1e3, 1),
+                           since_stats_ms=round((woke - next_stats + 0.1) * 1e3, 3))
+            else:
+                trace.wake(woke, planned)
             # Commands apply between samples, in arrival order.
+            n_commands = 0
             while True:
                 try:
                     cmd = commands.get_nowait()
                 except queue.Empty:
                     break
+                n_commands += 1
+                last_command = cmd[0]
                 if cmd[0] == CMD_STOP:
                     return
                 if cmd[0] == CMD_REPLAY and replay:
@@ -170,7 +320,9 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
                     continue
                 kernel.apply(*cmd)
             now = now_fn()
+            t_commands = now - woke
             due = pacer.due(now, steps)
+            n_steps = due - steps
             while steps < due:
                 ta = now_fn()
                 lag = pacer.lag_s(steps + 1, ta)
@@ -196,17 +348,32 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
                     overruns += 1
                 if lag > lag_max:
                     lag_max = lag
+            t_stepped = now_fn()
+            # Bookkeeping runs right after a batch: the next wake is the furthest away then.
             if now >= next_stats:
-                _publish_stats(stats, now, kernel, due, lags, costs, filled, overruns, lag_max)
+                _publish_stats(stats, now, kernel, due, lags, costs, scratch, filled, overruns, lag_max)
                 next_stats = now + 0.1
+            elif now >= next_trace:
+                _write_trace(cfg.trace_path, rt, trace, steps, due)
+                steal_traced = _steal_s(rt.cpu)
+                next_trace = now + TRACE_PERIOD_S
             if now >= next_parent_check:
                 if os.getppid() != parent:
                     return  # parent died: never leave an orphan driving the plant
                 next_parent_check = now + 0.2
-            rest = pacer.wait_s(steps, now_fn())
-            clock.sleep_s(min(max(rest, 0.0002), cfg.wake_period_s))
+            t_done = now_fn()
+            trace.work(woke, t_commands, t_stepped - now, t_done - t_stepped, n_steps, n_commands, last_command)
+            planned = max(pacer.next_wake_s(steps, t_done, wake_steps, cfg.wake_period_s), t_done + MIN_SLEEP_S)
+            if tracing:
+                ru_slept = getrusage(RUSAGE_THREAD)
+                delay_slept = _run_delay_s(sched_fd)
+            sleep_until(clock, planned, spin_s)
     finally:
         stats[Stat.RUNNING] = 0.0
+        if tracing:
+            _write_trace(cfg.trace_path, rt, trace, steps, due)
+            if sched_fd >= 0:
+                os.close(sched_fd)
         plant.close()
         tele.close()
 

@@ -44,14 +44,15 @@ N_STATS = 32
 class Ring:
     """A single-writer ring of structured rows living in a buffer (usually shared memory)."""
 
-    __slots__ = ("dtype", "capacity", "_head", "rows", "_n")
+    __slots__ = ("dtype", "capacity", "head_array", "rows")
 
     def __init__(self, buf: memoryview, offset: int, dtype: np.dtype, capacity: int) -> None:
         self.dtype = dtype
         self.capacity = capacity
-        self._head = np.ndarray((1,), dtype="<i8", buffer=buf, offset=offset)
+        # The published row count, shape (1,) int64. The compiled kernel (runtime/compiled.py)
+        # writes rows and this counter directly, in the same order as `write`.
+        self.head_array = np.ndarray((1,), dtype="<i8", buffer=buf, offset=offset)
         self.rows = np.ndarray((capacity,), dtype=dtype, buffer=buf, offset=offset + _HEADER_BYTES)
-        self._n = int(self._head[0])
 
     @staticmethod
     def nbytes(dtype: np.dtype, capacity: int) -> int:
@@ -60,19 +61,19 @@ class Ring:
     @property
     def head(self) -> int:
         """Number of rows ever written (the next row's index)."""
-        return int(self._head[0])
+        return int(self.head_array[0])
 
     def write(self, row: tuple) -> None:
         """Writer only: append one row given as a tuple in dtype field order."""
-        n = self._n
+        head = self.head_array
+        n = int(head[0])
         self.rows[n % self.capacity] = row
-        self._n = n + 1
-        self._head[0] = n + 1
+        head[0] = n + 1
 
     def read(self, cursor: int, max_rows: int | None = None) -> tuple[np.ndarray, int, int]:
         """Copy rows [cursor, head). Returns (rows, new_cursor, lost) where `lost` counts
         rows that were overwritten before they could be read."""
-        head = int(self._head[0])
+        head = int(self.head_array[0])
         cap = self.capacity
         lost = 0
         start = cursor
@@ -87,7 +88,7 @@ class Ring:
             out = self.rows[i0:i1].copy()
         else:
             out = np.concatenate((self.rows[i0:], self.rows[:i1]))
-        head2 = int(self._head[0])
+        head2 = int(self.head_array[0])
         oldest_valid = head2 - cap
         if oldest_valid > start:
             drop = oldest_valid - start

@@ -7,9 +7,10 @@ Layout (the tables are the recording helper's; this module fills them):
   (active | closed | complete | interrupted), detail JSON (operator, seed, the protocol's factors,
   repeats, practice block and sha256, software version, config sha256).
 - conditions: one row per (trial, factor), value as text (the schedule, reproducible from the seed).
-- trials: state, loop start/end times, the captured sample range, run and recording ids, detail
-  JSON (practice, abort reason, phantom confirmed, presses with their event seq: the key of the
-  recorder's presses table together with run_id).
+- trials: state, loop start/end times, the captured sample range, run and recording ids (the
+  recording open when the trial started: with a recorder attached, the trial's own MCAP file),
+  detail JSON (practice, abort reason, phantom confirmed, presses with their event seq: the key
+  of the recorder's presses table together with run_id).
 - scores: one row per TrialScore field: numbers in `value` with the unit from the name's suffix;
   outcome, source and the press lists as JSON in `detail`.
 """
@@ -20,7 +21,9 @@ import json
 import math
 from collections.abc import Callable
 from dataclasses import fields
+from typing import Protocol as _Protocol
 
+from backend.recording.export import unit_of  # the one name -> unit rule
 from backend.trials.protocol import FACTORS, Protocol
 from backend.trials.scoring import TrialScore
 from backend.trials.session import TERMINAL, Press, Session, Trial, TrialState
@@ -28,18 +31,10 @@ from backend.trials.session import TERMINAL, Press, Session, Trial, TrialState
 SESSION_STATES = ("active", "closed", "complete", "interrupted")
 INTERRUPTED_REASON = "the backend stopped during this trial"
 _TEXT_SCORE_FIELDS = ("source", "outcome", "press_t_s", "press_depth_m")
-_UNITS = (("_mps", "m/s"), ("_m", "m"), ("_s", "s"), ("_n", "N"))
 
 
 class PersistError(RuntimeError):
     """The stored sessions are inconsistent (e.g. a schedule that its seed does not reproduce)."""
-
-
-def unit_of(name: str) -> str:
-    for suffix, unit in _UNITS:
-        if name.endswith(suffix):
-            return unit
-    return ""
 
 
 def _num(v) -> float | None:
@@ -50,25 +45,53 @@ def _condition_value(factor: str, value) -> str:
     return value if factor == "feedback" else repr(float(value))
 
 
+class TrialRecorder(_Protocol):
+    """What TrialStore needs of backend.recording.recorder.Recorder: one MCAP file per trial."""
+
+    @property
+    def trial(self) -> tuple[str, int] | None: ...
+
+    def open_trial(self, session_id: str, trial_index: int, from_t_s: float | None = None) -> int: ...
+
+    def close_trial(self) -> None: ...
+
+
 class TrialStore:
     """Writes and reads trial sessions through one recording Store.
 
     `run_id`: the backend run the trials belong to (0 = none, stored as NULL);
-    `recording_id()`: the MCAP recording open at the moment (None = none).
-    Every save is one transaction committed before it returns; a failure raises the store's
-    StoreError and nothing of that save is on disk.
+    `recording_id()`: the MCAP recording open at the moment (None = none); a trial is linked to
+    the one open at its start. Every save is one transaction committed before it returns; a
+    failure raises the store's StoreError and nothing of that save is on disk.
+    `recorder` (optional): gives each trial its own MCAP file. The save that makes a trial
+    running first opens its file (a refusal — recording failed — raises RecorderFault and nothing
+    is saved: no trial starts unrecorded); the save that ends it (done/aborted) closes the file
+    once committed. A start whose commit fails closes the file it had opened.
     """
 
-    def __init__(self, store, run_id: int = 0, recording_id: Callable[[], int | None] = lambda: None) -> None:
+    def __init__(self, store, run_id: int = 0, recording_id: Callable[[], int | None] = lambda: None,
+                 recorder: TrialRecorder | None = None) -> None:
         self.store = store
         self.run_id = run_id or None
         self.recording_id = recording_id
+        self.recorder = recorder
         self.load_errors: list[str] = []  # sessions `load` skipped, with the reason
 
-    def _tx(self):
-        # The Store's own transaction (its lock, BEGIN IMMEDIATE, StoreError on failure); it has no
-        # public write method for the issue-7 tables yet.
-        return self.store._tx()
+    def _open_recordings(self, s: Session, trials: list[Trial]) -> bool:
+        """Open the trial file of a trial that is running but not yet recorded; True if one was opened."""
+        rec = self.recorder
+        if rec is None:
+            return False
+        for t in trials:
+            if t.state == TrialState.RUNNING and rec.trial != (s.id, t.index):
+                rec.open_trial(s.id, t.index, t.t_start_s)
+                return True
+        return False
+
+    def _close_recordings(self, s: Session, trials: list[Trial]) -> None:
+        rec = self.recorder
+        if rec is not None and any(t.state in TERMINAL and rec.trial == (s.id, t.index) for t in trials):
+            rec.close_trial()
 
     # -- writing ------------------------------------------------------------------------
     def save(self, s: Session, state: str, trials: list[Trial] | None = None, *, with_conditions: bool = False) -> None:
@@ -81,7 +104,19 @@ class TrialStore:
                   "factors": {f: list(p.factors[f]) for f in FACTORS}, "repeats": p.repeats,
                   "practice_trials": p.practice_trials, "protocol_sha256": p.source_sha256,
                   "software_version": s.software_version, "config_sha256": s.config_sha256, "n_trials": s.n}
-        with self._tx() as cur:
+        changed = s.trials if trials is None else trials
+        opened = self._open_recordings(s, changed)
+        try:
+            self._write(s, p, state, detail, changed, with_conditions)
+        except BaseException:
+            if opened:
+                self.recorder.close_trial()
+            raise
+        self._close_recordings(s, changed)
+
+    def _write(self, s: Session, p: Protocol, state: str, detail: dict, trials: list[Trial],
+               with_conditions: bool) -> None:
+        with self.store.transaction() as cur:
             cur.execute("INSERT INTO sessions (id, protocol, participant, started_wall_s, ended_wall_s, state, detail) "
                         "VALUES (?,?,?,?,?,?,?) ON CONFLICT(id) DO UPDATE SET ended_wall_s=excluded.ended_wall_s, "
                         "state=excluded.state, detail=excluded.detail",
@@ -91,7 +126,7 @@ class TrialStore:
                 cur.executemany("INSERT OR REPLACE INTO conditions VALUES (?,?,?,?)",
                                 [(s.id, t.index, f, _condition_value(f, getattr(t.scheduled.condition, f)))
                                  for t in s.trials for f in FACTORS])
-            for t in (s.trials if trials is None else trials):
+            for t in trials:
                 self._save_trial(cur, s, t)
 
     def _save_trial(self, cur, s: Session, t: Trial) -> None:
@@ -100,7 +135,7 @@ class TrialStore:
                   "presses": [{"t_s": p.t_s, "tip_depth_m": p.tip_depth_m, "pos_m": p.pos_m, "press_id": p.press_id,
                                "event_seq": p.event_seq} for p in t.presses]}
         run_id = self.run_id if t.state != TrialState.PENDING else None
-        rec_id = self.recording_id() if t.state != TrialState.PENDING else None
+        rec_id = self.recording_id() if t.t_start_s is not None else None  # kept from the start on (COALESCE)
         cur.execute("INSERT INTO trials (session_id, trial_index, run_id, state, started_t_s, ended_t_s, "
                     "first_sample_seq, last_sample_seq, recording_id, detail) VALUES (?,?,?,?,?,?,?,?,?,?) "
                     "ON CONFLICT(session_id, trial_index) DO UPDATE SET "

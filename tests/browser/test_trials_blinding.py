@@ -9,6 +9,7 @@ import re
 
 import httpx
 import pytest
+from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
 from backend.trials.protocol import load_protocol, make_schedule
 
@@ -49,9 +50,18 @@ def test_operator_blinded_supervisor_sees_condition_and_press(running, browser):
         sup.click("#create")
         sup.wait_for_function("() => /Active session/.test(document.getElementById('session-info').textContent)",
                               timeout=10_000)
-        sup.click("#next")
-        sup.wait_for_function("() => /Trial 1 of 36 · ready/.test(document.getElementById('trial-label').textContent)",
-                              timeout=10_000)
+        # On the simulated plant `next` also sets the phantom, refused (409) while the demo's cycling
+        # operator has the tip in the tissue: click again until the loop accepts it.
+        for _ in range(45):
+            sup.click("#next")
+            try:
+                sup.wait_for_function("() => /Trial 1 of 36 · ready/.test("
+                                      "document.getElementById('trial-label').textContent)", timeout=2_000)
+                break
+            except PlaywrightTimeout:
+                continue
+        else:
+            raise AssertionError("the simulated phantom was never accepted")
         sup.click("#confirm")
         sup.wait_for_function("() => /confirmed/.test(document.getElementById('phantom').textContent)",
                               timeout=10_000)

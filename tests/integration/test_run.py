@@ -142,7 +142,9 @@ def _clear_earlier_alarm(rc) -> None:
     if _state(rc)["safety"]["state"] == "safe":
         r = httpx.post(rc.api_url + "/api/reset", headers=rc.headers("supervisor"), timeout=3.0)
         assert r.status_code == 200, r.text
-    assert _state(rc)["safety"]["state"] == "normal"
+    st = _state(rc)
+    recent = httpx.get(rc.api_url + "/api/events", headers=rc.headers("supervisor"), timeout=3.0).json()[-12:]
+    assert st["safety"]["state"] == "normal", (st["safety"], [(e["kind"], e["label"], e["t_s"]) for e in recent])
 
 
 def test_estop_latches_until_acknowledged(running):

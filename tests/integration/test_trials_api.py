@@ -74,15 +74,22 @@ def test_session_lifecycle_blinding_and_bad_input(rc):
 
     with connect(ws_url + rc.operator_token, open_timeout=5.0, max_size=2**23) as op, \
          connect(ws_url + rc.supervisor_token, open_timeout=5.0, max_size=2**23) as sup:
-        nxt = _post(rc, "/api/trials/next")
+        # On the simulated plant `next` also sets the phantom, which the loop refuses while the
+        # tip is in the tissue (the live demo's cycling operator): 409 until it is back in air.
+        deadline = time.monotonic() + 90.0
+        while True:
+            nxt = _post(rc, "/api/trials/next")
+            if nxt.status_code != 409 or time.monotonic() > deadline:
+                break
+            assert "retract the needle" in nxt.json()["detail"], nxt.text
+            assert _get(rc, "/api/trials/current").json()["state"] == "pending"  # nothing changed
+            time.sleep(0.5)
         assert nxt.status_code == 200, nxt.text
         cond = nxt.json()["condition"]
         assert cond == expected[0].condition.as_dict() and nxt.json()["state"] == "ready"
         st = _get(rc, "/api/state").json()
         assert st["mode"] == cond["feedback"] and st["alpha"] == cond["alpha"]
-        early = _post(rc, "/api/trials/start")
-        assert early.status_code == 409 and "confirm the phantom" in early.json()["detail"]
-        assert _post(rc, "/api/trials/confirm-phantom").status_code == 200
+        assert nxt.json()["phantom_confirmed"] is True  # applied by the loop (PHANTOM event), nothing to mount
         assert _post(rc, "/api/trials/start").json()["state"] == "running"
         again = _post(rc, "/api/trials/start")
         assert again.status_code == 409 and "already running" in again.json()["detail"]
@@ -90,6 +97,7 @@ def test_session_lifecycle_blinding_and_bad_input(rc):
         time.sleep(1.0)
         ack = _post(rc, "/api/press", "operator")
         assert ack.status_code == 200, ack.text
+        assert ack.json()["tip_depth_m"] is None and ack.json()["pos_m"] is None  # blinded operator
         time.sleep(0.5)
         cur = _get(rc, "/api/trials/current", "operator").json()
         assert cur["trial"] == 1 and cur["n_trials"] == 36 and cur["presses"] == 1 and cur["state"] == "running"
@@ -109,6 +117,8 @@ def test_session_lifecycle_blinding_and_bad_input(rc):
     assert trial_op and all(m["condition"] is None and m["phantom"] is None for m in trial_op)
     assert {"frame", "score", "trial"} <= {m["type"] for m in sup_msgs}
     assert any(m["type"] == "trial" and m["condition"] == cond for m in sup_msgs)
+    phantom = [e for e in _get(rc, "/api/events").json() if e["kind"] == "phantom"]
+    assert phantom and phantom[-1]["value"] == pytest.approx(cond["membrane_depth_mm"] / 1000)
     ev = _get(rc, "/api/events", "operator").json()
     assert all(e["kind"] not in ("control", "phase") for e in ev)
 

@@ -1,11 +1,13 @@
-"""Detector scoring: truth events from the simulation's membrane state, windows, greedy one-to-one matching."""
+"""`evaluate` scoring: estimator error rows per true phase (seed 000 Tables 2-3); detector truth events, windows, matching."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from backend.estimation.cli_evaluate import detector_scores, match, random_settings, truth_events
-from backend.types import SAMPLE_DTYPE
+from backend.estimation.cli_evaluate import (detector_scores, error_rows, match, random_settings, true_phases,
+                                             truth_events)
+from backend.types import SAMPLE_DTYPE, Phase
 
 
 def _rows(states):
@@ -48,3 +50,32 @@ def test_random_settings_are_per_run_and_validate():
     a.tissue.validate()
     a.operator.validate()
     assert a.operator.start_pos_m < a.tissue.surface_pos_m  # each run starts just above the surface
+
+
+def test_error_rows_are_seed000_table2_3_per_true_phase():
+    rng = np.random.default_rng(0)
+    phase = np.repeat([int(Phase.I), int(Phase.II), -1], [50, 80, 10])  # -1: after the turn-back, not scored
+    truth = rng.normal(1.0, 0.3, phase.size)
+    est = truth + rng.normal(0.0, 0.1, phase.size)
+    rows = error_rows("p", "paper", 6.63, truth, est, phase)
+    assert [r["phase"] for r in rows] == ["I", "II", "III"]
+    for r, ph in zip(rows[:2], (Phase.I, Phase.II)):
+        e = (truth - est)[phase == int(ph)]  # seed 000: measured minus estimated friction
+        assert r["samples"] == e.size
+        assert r["mean_error_n"] == pytest.approx(e.mean())
+        assert r["rmse_n"] == pytest.approx(np.sqrt(np.mean(e ** 2)))  # eq. (18)
+        assert r["max_error_n"] == e[np.argmax(np.abs(e))]  # signed, like Table 2's -0.27 N
+        assert set(r) == {"preset", "variant", "mu0", "phase", "mean_error_n", "max_error_n", "rmse_n", "samples"}
+    assert rows[2] == {"preset": "p", "variant": "paper", "mu0": 6.63, "phase": "III", "mean_error_n": None,
+                       "max_error_n": None, "rmse_n": None, "samples": 0}
+
+
+def test_true_phases_follow_friction_onset_and_the_first_advance():
+    n = 9
+    rows = np.zeros(n, SAMPLE_DTYPE)
+    rows["tip_depth_m"] = [-1e-3, 1e-3, 2e-3, 3e-3, 4e-3, 5e-3, 6e-3, 7e-3, 6e-3]
+    rows["pos_m"] = rows["tip_depth_m"] + 0.02  # the operator turns back after sample 7
+    rows["true_layer"] = [-1, 0, 0, 0, 1, 1, -2, -2, -2]
+    rows["true_friction_n"] = [0, 0, 0, 0.2, 0.0, 0.3, 0.3, 0.3, 0.3]  # a stuck shaft may read 0 again: still II
+    A, I, II, III = int(Phase.AIR), int(Phase.I), int(Phase.II), int(Phase.III)
+    assert true_phases(rows).tolist() == [A, I, I, II, II, II, III, III, -1]

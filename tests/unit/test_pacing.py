@@ -1,14 +1,16 @@
-"""Pacing arithmetic of the loop (backend/runtime/pacing.py): steps due at a speed, pause, slip; no clock."""
+"""Pacing arithmetic of the loop (backend/runtime/pacing.py): steps due at a speed, pause, slip, the wake
+grid and the wake trace; no clock."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from backend.runtime.pacing import Pacer, PacingError
+from backend.runtime.pacing import TRACE_EDGES_MS, Pacer, PacingError, WakeTrace
 
 DT = 1.0 / 5000
 
@@ -112,3 +114,91 @@ def test_loop_time_is_the_integral_of_speed_over_unpaused_wall_time(segments):
     assert steps >= 0
     # A pause drops at most the partial step in progress.
     assert expected / DT - pauses - 1 <= steps <= expected / DT + 1
+
+
+# --- wakes on a grid of due times (Pacer.next_wake_s) ---------------------------------------------
+
+def test_wakes_sit_on_the_due_time_of_every_fifth_step():
+    p = Pacer(DT, 10.0)
+    assert p.next_wake_s(0, 10.0, 5, 1.0) == pytest.approx(10.0 + 5 * DT, abs=1e-12)
+    assert p.next_wake_s(5, 10.0 + 5 * DT, 5, 1.0) == pytest.approx(10.0 + 10 * DT, abs=1e-12)
+    # Mid-grid (a wake ran 7 steps after being late): the next wake is still on the grid.
+    assert p.next_wake_s(7, 10.0 + 7 * DT, 5, 1.0) == pytest.approx(10.0 + 10 * DT, abs=1e-12)
+    # Never later than max_wait after now; in the past when behind (the loop then runs at once).
+    assert p.next_wake_s(0, 10.0, 5, 1e-4) == pytest.approx(10.0 + 1e-4)
+    assert p.next_wake_s(0, 11.0, 5, 1.0) < 11.0
+
+
+def test_wake_grid_scales_with_speed_and_pauses_wait_the_maximum():
+    p = Pacer(DT, 0.0)
+    p.set_speed(2.0, 0.0)
+    assert p.next_wake_s(0, 0.0, 5, 1.0) == pytest.approx(10 * DT / 2.0, abs=1e-12)  # 10 steps = 1 ms wall
+    p.set_speed(0.25, 0.0)
+    assert p.next_wake_s(0, 0.0, 5, 1.0) == pytest.approx(1 * DT / 0.25, abs=1e-12)  # at least one step
+    p.pause(0.0, 0)
+    assert p.next_wake_s(0, 3.0, 5, 0.001) == pytest.approx(3.001)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.floats(0.0, 0.03), min_size=1, max_size=300))
+def test_catch_up_runs_every_due_step_once_whatever_the_wake_lateness(lateness):
+    """Simulated loop: sleep to the planned wake, wake `late` later, run every due step. Every
+    step runs exactly once, in order, never before it is due; a punctual wake runs 5 steps
+    with lags 4, 3, 2, 1, 0 dt."""
+    p = Pacer(DT, 0.0)
+    steps = 0
+    planned = 0.0
+    ran = []
+    for late in lateness:
+        now = planned + late
+        due = p.due(now, steps)
+        lags = [p.lag_s(k, now) for k in range(steps + 1, due + 1)]
+        assert all(lag >= -1e-12 for lag in lags)
+        if late == 0.0 and steps % 5 == 0 and due - steps == 5:
+            assert lags == pytest.approx([4 * DT, 3 * DT, 2 * DT, DT, 0.0], abs=1e-9)
+        ran.extend(range(steps + 1, due + 1))
+        steps = due
+        assert p.lag_s(steps + 1, now) < 1e-12  # nothing due is left behind
+        planned = p.next_wake_s(steps, now, 5, 0.001)
+    assert ran == list(range(1, steps + 1))
+
+
+# --- the wake trace (WakeTrace) -------------------------------------------------------------------
+
+def test_wake_trace_histograms_count_every_wake_in_its_bin():
+    t = WakeTrace(0.0, stall_s=0.002)
+    wakes = [(0.001, 0.001), (0.002, 0.002), (0.0035, 0.003), (0.0135, 0.004)]  # (woke, planned)
+    for woke, planned in wakes:
+        t.wake(woke, planned)
+    s = t.summary()
+    assert s["wakes"] == 4 == sum(s["wake_gap_ms_hist"].values()) == sum(s["wake_late_ms_hist"].values())
+    assert s["wake_gap_ms_hist"]["0.9-1.1"] == 2 and s["wake_gap_ms_hist"]["1.5-2"] == 1
+    assert s["wake_gap_ms_hist"]["10-20"] == 1
+    assert s["wake_late_ms_hist"]["0-0.05"] == 2 and s["wake_late_ms_hist"]["0.5-0.9"] == 1
+    assert s["wake_gap_ms_max"] == pytest.approx(10.0) and s["wake_late_ms_max"] == pytest.approx(9.5)
+    assert len(TRACE_EDGES_MS) + 1 == len(s["wake_gap_ms_hist"])
+    # Only the 9.5 ms late wake is a stall, with its gap.
+    assert [(x["part"], x["ms"], x["gap_ms"]) for x in s["stalls"]] == [("wake", 9.5, 10.0)]
+
+
+def test_wake_trace_attributes_stalls_to_the_part_of_the_loop_that_took_the_time():
+    t = WakeTrace(100.0, stall_s=0.002)
+    t.wake(100.001, 100.001)
+    t.work(100.001, commands_s=0.011, steps_s=0.0001, stats_s=0.0003, n_steps=5, n_commands=1,
+           last_command="control")
+    t.wake(100.013, 100.002, minor_faults=0, runqueue_wait_ms=0.01)
+    s = t.summary()
+    assert [(x["part"], x["at_s"]) for x in s["stalls"]] == [("commands", 0.001), ("wake", 0.013)]
+    assert s["stalls"][0]["last_command"] == "control" and s["stalls"][0]["commands"] == 1
+    assert s["stalls"][1]["runqueue_wait_ms"] == 0.01
+    assert s["work_ms_max"]["commands"] == pytest.approx(11.0)
+    assert sum(s["work_ms_hist"]["steps"].values()) == 1
+    json.dumps(s)  # written as the loop's debug JSON
+
+
+def test_wake_trace_keeps_the_worst_stalls_only():
+    t = WakeTrace(0.0, stall_s=0.001, keep=3)
+    for i, late_ms in enumerate([5, 2, 9, 3, 7, 1.5]):
+        t.wake(i + late_ms * 1e-3, float(i))
+    assert sorted(x["ms"] for x in t.summary()["stalls"]) == [5, 7, 9]
+    assert [x["at_s"] for x in t.summary()["stalls"]] == sorted(x["at_s"] for x in t.summary()["stalls"])

@@ -159,6 +159,11 @@ def test_pork_ribs_phase_I_puncture_at_5mm_with_no_friction(pork):
     half = tr["tip_depth_m"][: i_p - 25] < 0.0025
     # Non-linear rise: the second half of the indentation gains more force than the first.
     assert f1[~half].max() - f1[half].max() > 1.5 * (f1[half].max() - f1[0])
+    # Seed 000 Table 2: the paper's estimator (friction -> lam - s*xdot, s*xdot = 0.59 N) errs by
+    # at most -0.13 N in phase I, so the force before the puncture stays <= 0.72 N; it then drops
+    # to the phase II cutting level (0.5 N, "all the forces reduced sharply").
+    peak = tr["true_tip_force_n"][:i_p + 1].max()
+    assert 0.6 < peak <= 0.73
 
 
 def test_pork_ribs_phase_II_tip_force_and_fibre_rupture_peaks(pork):
@@ -167,6 +172,9 @@ def test_pork_ribs_phase_II_tip_force_and_fibre_rupture_peaks(pork):
     exit_ = int(np.argmax(tr["true_layer"] == -2))
     ph2 = slice(i_p + 1000, exit_)
     assert np.mean(tr["tip_force_n"][ph2]) == pytest.approx(0.5, abs=0.15)
+    # Seed 000: "the needle tip force remained constant at 0.5 N" (3 mm/s), not Table 1's
+    # silicone s*xdot = 197 * 0.003 = 0.59 N; the pork cutting law gives it without sensor noise.
+    assert np.mean(tr["true_tip_force_n"][ph2]) == pytest.approx(0.5, abs=0.02)
     # Rupture peaks: the total force (2 ms mean) drops by > 0.1 N within 20 ms.
     f = np.convolve(tr["total_force_n"][ph2], np.ones(10) / 10, mode="valid")
     drops = f[:-100] - f[100:]

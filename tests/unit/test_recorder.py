@@ -1,9 +1,13 @@
-"""Recorder: rings -> MCAP + SQLite off the loop, commit-before-answer, behind/fault alarms, crash recovery."""
+"""Recorder: rings -> MCAP (writer process) + SQLite (API side), per-trial files, commit-before-answer,
+behind/fault alarms, crash recovery; RingWriter's routing and loss accounting without a process."""
 
 from __future__ import annotations
 
 import dataclasses
 import errno
+import functools
+import os
+import signal
 import threading
 
 import numpy as np
@@ -12,6 +16,10 @@ import pytest
 from backend.config import RecordingConfig, Settings
 from backend.recording.mcap_io import read_recording
 from backend.recording.recorder import Recorder, RecorderFault
+from backend.recording.store import Store
+from backend.recording.writer import (
+    C_BEHIND, C_LOST, F_FIRST, F_LAST, F_SAMPLES, N_COUNTERS, RUN, TRIAL, RingWriter, Target, counter_index,
+)
 from backend.runtime.ring import Telemetry
 from backend.types import SAMPLE_DTYPE, AlarmCode, EventKind
 from tests import faultfs
@@ -42,20 +50,25 @@ def push_event(ring, kind: int, code: int = 0, value: float = 0.0, cmd_id: int =
     return seq
 
 
+def wait(cond, what: str) -> None:
+    ev = threading.Event()
+    for _ in range(3000):  # up to ~30 s on a loaded machine; no timing is asserted
+        if cond():
+            return
+        ev.wait(0.01)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
 class Harness:
     def __init__(self, tmp_path, **kw) -> None:
         self.tele = Telemetry.create(CAP, 256)
         self.alarms: list[AlarmCode] = []
         self.settings = _settings(tmp_path)
         self.rec = Recorder(self.settings, self.tele, self.alarms.append, **kw)
+        self.wait = wait
 
-    def wait(self, cond, what: str) -> None:
-        ev = threading.Event()
-        for _ in range(2000):  # up to ~20 s on a loaded machine; no timing is asserted
-            if cond():
-                return
-            ev.wait(0.01)
-        raise AssertionError(f"timed out waiting for {what}")
+    def caught_up(self) -> bool:
+        return self.rec.status()["backlog"] == 0
 
     def close(self) -> None:
         if self.rec.store is not None:
@@ -70,12 +83,13 @@ def h(tmp_path):
     hh.close()
 
 
-def test_records_every_sample_and_event(h):
+def test_records_every_sample_and_event_from_its_own_process(h):
     h.rec.start()
+    assert h.rec._proc.pid != os.getpid() and h.rec.writer_priority  # a process of its own, priority reported
     parts = []
     for _ in range(3):
         parts.append(push_samples(h.tele.samples, 3000))
-        h.wait(lambda: h.rec.status()["backlog"] == 0, "recorder to catch up")
+        h.wait(h.caught_up, "recorder to catch up")
     rows = np.concatenate(parts)
     seqs = [push_event(h.tele.events, EventKind.LOOP_STARTED), push_event(h.tele.events, EventKind.PHASE, 1)]
     h.wait(lambda: h.rec.status()["samples"] == len(rows), "samples recorded")
@@ -88,49 +102,85 @@ def test_records_every_sample_and_event(h):
     assert data.samples.tobytes() == rows.tobytes()
     assert list(data.events["seq"]) == seqs
     assert data.configuration["loop"]["rate_hz"] == 5000.0
-    from backend.recording.store import Store
-
     s = Store(store_path)
     rec = s.recordings()[-1]
-    assert (rec["status"], rec["samples"], rec["first_sample_seq"], rec["last_sample_seq"], rec["events"]) == (
-        "closed", 9000, 1, 9000, 2)
+    assert (rec["status"], rec["samples"], rec["first_sample_seq"], rec["last_sample_seq"], rec["events"],
+            rec["session_id"]) == ("closed", 9000, 1, 9000, 2, None)
     config = s.execute("SELECT configuration FROM runs WHERE id=?", (run,))[0][0]
     assert "o" * 20 not in config and "t" * 20 not in config  # tokens never reach the store
     s.close()
     assert h.alarms == []
 
 
+def test_each_trial_gets_its_own_file_and_the_rest_stays_in_the_run_file(h):
+    h.rec.start()
+    run_rec = h.rec.recording_id
+    before = push_samples(h.tele.samples, 2000)
+    h.wait(h.caught_up, "run samples")
+    trial_rec = h.rec.open_trial("S-1/x", 4)
+    assert h.rec.trial == ("S-1/x", 4) and h.rec.recording_id == trial_rec != run_rec
+    with pytest.raises(RecorderFault, match="still being recorded"):
+        h.rec.open_trial("S-1/x", 5)
+    during = push_samples(h.tele.samples, 1500)
+    press = push_event(h.tele.events, EventKind.PRESS, 0, 1.0, cmd_id=7)
+    h.wait(lambda: h.rec.status()["samples"] == 1500, "trial samples")
+    h.rec.close_trial()
+    h.rec.close_trial()  # between trials: nothing to do
+    assert h.rec.trial is None and h.rec.recording_id == run_rec
+    after = push_samples(h.tele.samples, 700)
+    h.wait(lambda: h.rec.status()["samples"] == 2700, "run samples after the trial")
+    rows = {r["id"]: r for r in h.rec.store.recordings()}
+    h.rec.stop()
+    run_data, trial_data = read_recording(rows[run_rec]["path"]), read_recording(rows[trial_rec]["path"])
+    # Every sample is in exactly one file, in order; the trial's file holds the trial's span and its press.
+    assert trial_data.samples.tobytes() == during.tobytes()
+    assert run_data.samples.tobytes() == np.concatenate([before, after]).tobytes()
+    assert list(trial_data.events["seq"]) == [press] and len(run_data.events) == 0
+    assert trial_data.metadata["session_id"] == "S-1/x" and trial_data.metadata["trial_index"] == "4"
+    assert "S-1_x-trial005" in rows[trial_rec]["path"]
+    s = Store(h.rec.data_dir / "needle-console.sqlite3")
+    got = {r["id"]: r for r in s.recordings()}
+    s.close()
+    assert (got[trial_rec]["status"], got[trial_rec]["session_id"], got[trial_rec]["trial_index"],
+            got[trial_rec]["samples"], got[trial_rec]["first_sample_seq"], got[trial_rec]["last_sample_seq"]) == (
+        "closed", "S-1/x", 4, 1500, 2001, 3500)
+    assert (got[run_rec]["status"], got[run_rec]["samples"]) == ("closed", 2700)
+
+
 def test_command_is_committed_when_commit_command_returns(h):
     h.rec.start()
-    h.rec._stop.set()  # freeze the background threads: only the command path may write
-    for t in h.rec._threads:
-        t.join()
     seq = push_event(h.tele.events, EventKind.PRESS, 0, 1.0, cmd_id=42)
     audit_seq = h.rec.commit_command("operator", "press", 42, seq, "press")
     run = h.rec.run_id
-    assert h.rec.store.execute("SELECT press_id, cmd_id FROM presses WHERE run_id=? AND event_seq=?",
-                               (run, seq)) == [(1, 42)]
-    assert [(a.seq, a.role, a.command, a.result) for a in h.rec.store.audit(run)] == [
-        (audit_seq, "operator", "press", "press")]
+    # A second connection sees it: it is committed, not just visible to ours.
+    other = Store(h.rec.store.path)
+    try:
+        assert other.execute("SELECT press_id, cmd_id FROM presses WHERE run_id=? AND event_seq=?",
+                             (run, seq)) == [(1, 42)]
+        assert [(a.seq, a.role, a.command, a.result) for a in other.audit(run)] == [
+            (audit_seq, "operator", "press", "press")]
+    finally:
+        other.close()
 
 
-def test_falling_behind_raises_the_alarm_and_counts_losses(h):
+def test_a_stalled_writer_raises_recorder_behind_and_catches_up(h):
     h.rec.start()
-    h.rec._stop.set()  # freeze the ring thread: we drive the pump ourselves
-    for t in h.rec._threads:
-        t.join()
-    push_samples(h.tele.samples, CAP // 2 + 10)  # backlog above behind_fraction = 0.5, nothing lost yet
-    h.rec._pump()
-    assert h.alarms == [AlarmCode.RECORDER_BEHIND] and h.rec.status()["samples_lost"] == 0
-    push_samples(h.tele.samples, CAP + 500)  # the ring overwrote 500 rows the recorder never saw
-    h.rec._pump()
-    assert h.rec.status()["samples_lost"] == 500
-    assert h.rec.status()["samples"] == CAP // 2 + 10 + CAP
+    pid = h.rec._proc.pid
+    os.kill(pid, signal.SIGSTOP)  # the writer gets no CPU, as under overload
+    try:
+        rows = push_samples(h.tele.samples, CAP // 2 + 100)  # backlog above behind_fraction = 0.5
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    h.wait(lambda: AlarmCode.RECORDER_BEHIND in h.alarms, "the behind alarm")
+    h.wait(lambda: h.rec.status()["samples"] == len(rows), "catch-up")
+    h.wait(lambda: not h.rec.behind, "the all-clear")
+    assert h.rec.status()["samples_lost"] == 0 and AlarmCode.RECORDER_FAULT not in h.alarms
 
 
-def test_disk_full_on_mcap_raises_fault_refuses_new_recordings_and_keeps_acknowledged(tmp_path):
-    made: list = []
-    hh = Harness(tmp_path, opener=faultfs.opener(200_000, errno.ENOSPC, made))
+def test_disk_full_on_mcap_raises_fault_refuses_new_trials_and_keeps_acknowledged(tmp_path):
+    # The fault-injecting file layer is pickled into the writer process.
+    opener = functools.partial(faultfs.FaultyFile, budget_bytes=200_000, err=errno.ENOSPC)
+    hh = Harness(tmp_path, opener=opener)
     try:
         hh.rec.start()
         seq = push_event(hh.tele.events, EventKind.PRESS, 0, 1.0, cmd_id=1)
@@ -139,13 +189,12 @@ def test_disk_full_on_mcap_raises_fault_refuses_new_recordings_and_keeps_acknowl
             push_samples(hh.tele.samples, 2000)
             if hh.rec.fault:
                 break
-            hh.wait(lambda: hh.rec.status()["backlog"] == 0 or hh.rec.fault, "recorder to catch up")
+            hh.wait(lambda: hh.caught_up() or hh.rec.fault, "recorder to catch up")
         hh.wait(lambda: bool(hh.rec.fault), "the fault")
         assert "No space left" in hh.rec.fault
         assert hh.alarms.count(AlarmCode.RECORDER_FAULT) == 1
         with pytest.raises(RecorderFault, match="refused"):
-            hh.rec.open_recording("s1", 0)
-        assert made[0].faults >= 1
+            hh.rec.open_trial("s1", 0)
         # The press acknowledged before the fault is still there; SQLite still takes new commands.
         run = hh.rec.run_id
         assert hh.rec.store.execute("SELECT COUNT(*) FROM presses WHERE run_id=?", (run,))[0][0] == 1
@@ -173,25 +222,57 @@ def test_store_full_makes_commit_command_fail_and_alarm(h):
     assert st.execute("SELECT COUNT(*) FROM presses")[0][0] == 1
     assert st.integrity_check() == "ok"
     with pytest.raises(RecorderFault):
-        h.rec.open_recording()
+        h.rec.open_trial("s1", 0)
 
 
-def test_crashed_recording_is_recovered_on_next_start(tmp_path):
+def test_killed_writer_is_a_fault_and_its_file_is_recovered_on_next_start(tmp_path):
     a = Harness(tmp_path)
     a.rec.start()
     rows = push_samples(a.tele.samples, 4000)
     a.wait(lambda: a.rec.status()["samples"] == 4000, "samples recorded")
-    # A second recorder while the first is alive must not touch its open file.
+    trial = a.rec.open_trial("s1", 0)
+    trial_rows = push_samples(a.tele.samples, 1000)
+    a.wait(lambda: a.rec.status()["samples"] == 1000, "trial samples recorded")
+    # A second recorder while the first writer is alive must not touch its open files.
     b = Harness(tmp_path)
     b.rec.start()
     assert b.rec.recovered == []
     b.close()
-    # "kill -9": threads stop, the file is left without summary, its lock dies with the handle.
+    paths = {r["id"]: r["path"] for r in a.rec.store.recordings()}
+    os.kill(a.rec._proc.pid, signal.SIGKILL)  # kill -9 of the writer: files left without summary
+    a.wait(lambda: bool(a.rec.fault), "the fault")
+    assert AlarmCode.RECORDER_FAULT in a.alarms and "exited" in a.rec.fault
+    with pytest.raises(RecorderFault, match="refused"):
+        a.rec.open_trial("s1", 1)
+    a.close()
+    assert read_recording(paths[trial]).truncated
+    c = Harness(tmp_path)
+    try:
+        c.rec.start()
+        recs = {r["path"]: r for r in c.rec.store.recordings()}
+        run_rec, trial_rec = recs[paths[trial - 1]], recs[paths[trial]]
+        assert (trial_rec["status"], trial_rec["samples"]) == ("faulted", 1000)  # finished, reason kept
+        assert (run_rec["status"], run_rec["samples"]) == ("faulted", 4000)
+        for path, want in ((paths[trial - 1], rows), (paths[trial], trial_rows)):
+            data = read_recording(path)
+            assert not data.truncated and data.samples.tobytes() == want.tobytes()
+    finally:
+        c.close()
+
+
+def test_crashed_backend_recording_is_recovered_on_next_start(tmp_path):
+    a = Harness(tmp_path)
+    a.rec.start()
+    rows = push_samples(a.tele.samples, 3000)
+    a.wait(lambda: a.rec.status()["samples"] == 3000, "samples recorded")
+    path = a.rec.status()["path"]
+    # "kill -9" of the whole backend: the writer dies, the API side never writes again.
+    a.rec._stopping = True
     a.rec._stop.set()
+    os.kill(a.rec._proc.pid, signal.SIGKILL)
+    a.rec._proc.join()
     for t in a.rec._threads:
         t.join()
-    path = a.rec.status()["path"]
-    a.rec._writer.abandon()
     a.rec.store.close()
     a.rec.store = None
     a.tele.close()
@@ -201,8 +282,72 @@ def test_crashed_recording_is_recovered_on_next_start(tmp_path):
         c.rec.start()
         assert [r["path"] for r in c.rec.recovered] == [path]
         rec = [r for r in c.rec.store.recordings() if r["path"] == path][0]
-        assert rec["status"] == "recovered" and rec["samples"] == 4000
+        assert rec["status"] == "recovered" and rec["samples"] == 3000
         data = read_recording(path)
         assert not data.truncated and data.samples.tobytes() == rows.tobytes()
     finally:
         c.close()
+
+
+# -- RingWriter, in this process ---------------------------------------------------------------------------
+
+
+@pytest.fixture
+def core(tmp_path):
+    tele = Telemetry.create(CAP, 256)
+    counters = [0] * N_COUNTERS
+    w = RingWriter(tele, RecordingConfig(data_dir=str(tmp_path)), counters, sample_cursor=0, event_cursor=0)
+    w.open(RUN, Target(1, str(tmp_path / "run.mcap"), {}))
+    yield w, tele, counters, tmp_path
+    w.close_all()
+    tele.close()
+
+
+def test_ring_writer_counts_losses_and_flags_behind(core):
+    w, tele, c, _ = core
+    push_samples(tele.samples, CAP // 2 + 10)  # backlog above behind_fraction = 0.5, nothing lost yet
+    w.pump()
+    # Entered and, having caught up within the same pump, left again: the process reports the episode.
+    assert w.episodes == 1 and not w.behind and c[C_LOST] == 0
+    push_samples(tele.samples, CAP + 500)  # the ring overwrote 500 rows the writer never saw
+    w.pump()
+    assert c[C_LOST] == 500 and w.behind and w.episodes == 2 and c[C_BEHIND] == 1
+    assert c[counter_index(RUN, F_SAMPLES)] == CAP // 2 + 10 + CAP
+    push_samples(tele.samples, 10)
+    w.pump()  # caught up, nothing lost this time: all clear
+    assert not w.behind and c[C_BEHIND] == 0
+
+
+def test_ring_writer_switches_files_at_a_sample_boundary(core):
+    w, tele, c, tmp = core
+    a = push_samples(tele.samples, 300)
+    w.open(TRIAL, Target(2, str(tmp / "trial.mcap"), {}))  # takes the 300 rows into the run file first
+    b = push_samples(tele.samples, 200)
+    status, counters = w.close(TRIAL)
+    assert status == "closed" and (counters["samples"], counters["first_sample_seq"], counters["last_sample_seq"]) \
+        == (200, 301, 500)
+    assert w.close(TRIAL) is None
+    c_ = push_samples(tele.samples, 50)
+    w.pump()
+    assert (c[counter_index(RUN, F_SAMPLES)], c[counter_index(RUN, F_FIRST)], c[counter_index(RUN, F_LAST)]) == (
+        350, 1, 550)
+    assert read_recording(tmp / "trial.mcap").samples.tobytes() == b.tobytes()
+    w.close(RUN)
+    assert read_recording(tmp / "run.mcap").samples.tobytes() == np.concatenate([a, c_]).tobytes()
+
+
+def test_trial_file_takes_the_rows_since_its_start_time(core):
+    w, tele, c, tmp = core
+    before = push_samples(tele.samples, 300)
+    press = push_event(tele.events, EventKind.PRESS, 0, 1.0)  # t_s = seq * 0.01 = 0.01 s
+    w.pump()  # all of it went to the run file already
+    w.open(TRIAL, Target(2, str(tmp / "trial.mcap"), {}), from_t_s=float(before["t_s"][250]))
+    after = push_samples(tele.samples, 40)
+    status, counters = w.close(TRIAL)
+    data = read_recording(tmp / "trial.mcap")
+    assert data.samples.tobytes() == np.concatenate([before[250:], after]).tobytes()
+    assert (counters["samples"], counters["first_sample_seq"]) == (90, 251)
+    assert list(data.events["seq"]) == []  # the press (t = 0.01 s) is older than the start
+    w.open(TRIAL, Target(3, str(tmp / "trial2.mcap"), {}), from_t_s=0.0)
+    w.close(TRIAL)
+    assert list(read_recording(tmp / "trial2.mcap").events["seq"]) == [press]

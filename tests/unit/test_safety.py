@@ -9,7 +9,7 @@ from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from backend.config import DeviceConfig, SafetyConfig
-from backend.control.safety import CAT0, SafetySupervisor, SafetyTransitionError
+from backend.control.safety import CAT0, SS_LAST_POS, SS_LAST_SEQ, SS_LAST_T, SafetySupervisor, SafetyTransitionError
 from backend.types import AlarmCode, Reading, SafetyState
 
 DT = 2e-4
@@ -274,9 +274,10 @@ def test_every_fault_ends_in_the_safe_state(stream, hand_vel):
         s.estop()
     assert s.state in (SafetyState.STOPPING, SafetyState.SAFE)
     # Continue the stream cleanly (so a category-1 stop has to brake and time out, not trip on staleness).
-    seq = s._last_seq + 1
-    t = s._last_t_s + DT if math.isfinite(s._last_t_s) else 100.0
-    x0 = s._last_pos_m if math.isfinite(s._last_pos_m) else 0.05
+    last_seq, last_t, last_pos = s.s[SS_LAST_SEQ], s.s[SS_LAST_T], s.s[SS_LAST_POS]
+    seq = int(last_seq) + 1
+    t = last_t + DT if math.isfinite(last_t) else 100.0
+    x0 = last_pos if math.isfinite(last_pos) else 0.05
     for i in range(int(CFG.stop_timeout_s / DT) + 1):
         r = _reading(seq + i, pos=x0 + hand_vel * i * DT, vel=hand_vel, t=t + i * DT)
         s.check(r, 0.0)

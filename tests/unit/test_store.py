@@ -113,3 +113,25 @@ def test_configuration_json_has_no_tokens_and_round_trips():
     back = settings_from_json(text)
     assert json.loads(settings_json(back))["tissue"] == json.loads(text)["tissue"]
     assert back.tissue == st.tissue and back.controller == st.controller and back.loop == st.loop
+
+
+def test_public_transaction_commits_on_success_and_rolls_back_on_error(store, tmp_path):
+    with store.transaction() as cur:
+        cur.execute("INSERT INTO sessions (id, participant) VALUES ('s1', 'P01')")
+    other = Store(tmp_path / "s.sqlite3")  # committed: another connection sees it
+    try:
+        assert other.execute("SELECT participant FROM sessions WHERE id='s1'") == [("P01",)]
+    finally:
+        other.close()
+    with pytest.raises(KeyError):  # a non-SQL error propagates unchanged, after the rollback
+        with store.transaction() as cur:
+            cur.execute("INSERT INTO sessions (id) VALUES ('s2')")
+            raise KeyError("caller gave up")
+    with pytest.raises(StoreError, match="write failed"):  # an SQL error comes out as StoreError
+        with store.transaction() as cur:
+            cur.execute("INSERT INTO sessions (id) VALUES ('s3')")
+            cur.execute("INSERT INTO sessions (id) VALUES ('s1')")  # primary key taken
+    assert store.execute("SELECT id FROM sessions ORDER BY id") == [("s1",)]
+    with store.transaction() as cur:  # the lock was released each time
+        cur.execute("INSERT INTO sessions (id) VALUES ('s4')")
+    assert store.execute("SELECT COUNT(*) FROM sessions") == [(2,)]

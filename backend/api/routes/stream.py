@@ -47,8 +47,8 @@ async def stream(ws: WebSocket) -> None:
             if msg is not None:
                 await ws.send_text(msg.model_dump_json())
         while True:
-            for msg in await client.next_messages():
-                await ws.send_text(msg.model_dump_json())
+            for text in await client.next_messages():
+                await ws.send_text(text)
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:

@@ -24,7 +24,7 @@ from backend.api.schemas import (
     AbortRequest, ConditionModel, ErrorBody, ScheduleEntry, ScoreMsg, SessionCreate, SessionInfo, TrialStatusMsg,
 )
 from backend.clock import wall_time_s
-from backend.runtime.kernel import CMD_CONTROL
+from backend.runtime.kernel import CMD_CONTROL, CMD_PHANTOM
 from backend.trials.manager import TrialManager, condition_settings
 from backend.trials.protocol import ProtocolError, load_protocol
 from backend.trials.scoring import SOURCE_TRUTH
@@ -153,7 +153,10 @@ def current(m: TrialManager = Depends(get_trials), role: Role = Depends(require(
 @router.post("/next", response_model=TrialStatusMsg, responses=_ERR)
 async def next_trial(rt: Runtime = Depends(get_runtime), m: TrialManager = Depends(get_trials),
                      _: Role = Depends(require(Role.SUPERVISOR))) -> TrialStatusMsg:
-    """pending -> ready: the controller gets the condition's mode and alpha; the phantom must be confirmed."""
+    """pending -> ready: the controller gets the condition's mode and alpha. On the simulated plant the
+    phantom is set from the condition too (kernel command `phantom`, answered by a PHANTOM event before
+    the trial is ready; refused with 409 while the tip is in the tissue); on hardware the supervisor
+    mounts it and confirms (POST /api/trials/confirm-phantom) before the start."""
     s = _active(m)
     if s.current is not None:
         raise _conflict(TrialTransitionError(f"trial {s.current.index + 1} is {s.current.state.value}; "
@@ -162,11 +165,21 @@ async def next_trial(rt: Runtime = Depends(get_runtime), m: TrialManager = Depen
     if nxt is None:
         raise HTTPException(status.HTTP_409_CONFLICT, "every trial of this session is done or aborted")
     target = condition_settings(rt.settings, nxt.scheduled.condition)
+    simulated = rt.settings.plant == "sim"
+    if simulated:
+        cond = nxt.scheduled.condition
+        ev = await send_and_wait(rt, CMD_PHANTOM, cond.membrane_depth_m, cond.membrane_thickness_m,
+                                 role=Role.SUPERVISOR)
+        if ev.kind == "rejected":
+            hint = " (retract the needle out of the tissue first)" if ev.label == "INVALID_VALUE" else ""
+            raise HTTPException(status.HTTP_409_CONFLICT, f"simulated phantom refused: {ev.message}{hint}")
     ev = await send_and_wait(rt, CMD_CONTROL, float(FeedbackMode.parse(target.controller.mode)),
                              target.controller.alpha)
     if ev.kind == "rejected":
         raise HTTPException(status.HTTP_409_CONFLICT, f"controller refused the condition: {ev.message}")
     await asyncio.to_thread(m.prepare_next)  # commits to the store (fsync): off the event loop
+    if simulated:  # the loop applied the phantom (PHANTOM event): nothing to mount by hand
+        await asyncio.to_thread(m.confirm_phantom)
     broadcast(rt, m)
     return status_msg(m, Role.SUPERVISOR.value)
 

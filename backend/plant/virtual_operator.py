@@ -1,0 +1,393 @@
+"""The virtual study participant: a hand path that reacts to the felt hand force, and its "membrane detected" press.
+
+Seed 001 §II-D asks each user to insert blindly, press a button as soon as a membrane is
+perceived, continue until the puncture is perceived and stop right after it. This person
+does that from what a hand can feel: the measured handle force F_h (under the admittance
+controller about alpha x the tip force, or alpha x tip+shaft; seed 001 eq. 12/14) and, by
+proprioception, its own hand position/velocity.
+
+Perception (Weber's law, which seed 001 §IV invokes for its result): the felt force is
+low-passed over `perception_s`; its adaptation level `ref` follows it with a critically damped
+level+trend tracker of time constant `adapt_s` (a steady ramp, e.g. friction growing with
+depth, is adapted to; a change of the force's course is not). A rise
+is perceived when `f - ref > gain * (weber * ref + abs_threshold_n)`; a drop (a puncture)
+when the force falls below its recent peak (an envelope decaying over `envelope_s`) by
+`weber * peak + abs_threshold_n`. `gain = strategy / (1 + t_armed / urgency_s)`: a
+conservative person (strategy < 1; seed 001 §IV: "certain users seemed to take a
+conservative approach, where the acknowledgment of a false positive detection is preferred
+to overshoot") presses on smaller rises, and everyone's criterion drops the longer the
+search lasts. That comparison alone would let a person adapt away a resistance that keeps
+growing while they push, which a person cannot: seed 001 §IV / Fig. 7(c) shows tip+shaft users
+pressing *before* the membrane, taking the shaft friction that grows with depth for it, and
+Table I has their false positives rising with depth (median 0 -> 33 -> 83 % at 15/35/55 mm)
+while under tip feedback (felt force almost flat in the tissue, Fig. 7(b)) they stay at 0. So
+the person also remembers the tissue's resistance `f0` (the adaptation level when the search is
+armed) and presses when `f - f0 > gain * (growth_criterion * f0 + abs_threshold_n)`: a felt force
+grown to several times the remembered one reads as "something is there". The same `gain` scales
+it: a conservative person takes less growth for a membrane (seed 001 §IV prefers a false
+positive to an overshoot; §IV also suggests the friction prevents overshoots by making them press
+early), and one who has searched long without feeling anything takes less (urgency), so the
+deeper the membrane, the likelier a press before it. `growth_criterion` (default 4, i.e. five
+times the remembered resistance) is not a JND but a judgement of a practised user who expects
+some growth with depth; its value is set from seed 001 (under tip+shaft feedback in the
+brain-phantom preset the felt force just before a 15/35/55 mm membrane is about 1.8/3.6/5.6 x the
+search-start level, and Table I puts the median user's false press between the 15 and 55 mm
+cases); its spread between persons comes from `strategy` and `urgency_s`. The search is armed `arm_s` after the felt force first exceeds `contact_n`
+and the entry's rise has levelled off (tissue entry: the surface is known, its resistance is
+not the membrane). While paused and for `settle_s` after resuming, the adaptation level is
+held at the pre-pause force (the person expects it back) and no drop is taken for a
+puncture: self-caused changes are neither membrane nor puncture.
+
+Motion: moves of lognormal length at a per-move speed, separated by lognormal pauses; the
+intended speed falls with the felt force as `v / (1 + f / effort_n)` (a person pushes less
+fast against more resistance). After a perceived puncture, `reaction` later, the hand holds
+where it is for `hold_s`, then withdraws `withdraw_m` and holds. A person who felt the
+puncture without having pressed presses then (an overshoot) if its per-trial draw says so
+(`late_press_prob`).
+
+Flat arrays (the compiled-kernel convention, backend/_jit.py): `pack_virtual_operator` draws
+every random number of a trial (reaction times, move/pause lengths, speed factors, the late
+press) from its seed into `p`; `virtual_operator_step` is pure arithmetic on `p` and the
+state `s`. `VirtualOperator` is the operator-policy wrapper (backend/plant/operator.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from backend._jit import njit
+from backend.config import ConfigError
+
+# -- parameters p[...] -------------------------------------------------------------------
+(VP_SPEED, VP_EFFORT, VP_WEBER, VP_ABS, VP_STRATEGY, VP_URGENCY, VP_PERC, VP_ADAPT, VP_ENV, VP_CONTACT,
+ VP_ARM, VP_SETTLE, VP_HOLD, VP_WITHDRAW, VP_RETRACT, VP_START, VP_TARGET, VP_LATE_PRESS, VP_GROWTH) = range(19)
+VO_DRAWS = 16  # per kind of draw; used cyclically if a trial needs more
+VP_RT0 = 19  # reaction times (s)
+VP_MOVE0 = VP_RT0 + VO_DRAWS  # move lengths (s)
+VP_PAUSE0 = VP_MOVE0 + VO_DRAWS  # pause lengths (s)
+VP_SPF0 = VP_PAUSE0 + VO_DRAWS  # per-move speed factors (-)
+N_VO_P = VP_SPF0 + VO_DRAWS
+
+# -- state s[...] ------------------------------------------------------------------------
+(VS_POS, VS_VEL, VS_MODE, VS_F, VS_REF, VS_ENV, VS_T_MODE, VS_T_ARMED, VS_SEG, VS_T_SEG, VS_PAUSED,
+ VS_T_SETTLE, VS_PRESS_IN, VS_STOP_IN, VS_PRESSED, VS_RT_I, VS_HOLD_POS, VS_PRESS_T, VS_T, VS_TREND,
+ VS_F0) = range(21)
+N_VO_S = 21
+
+# Modes (s[VS_MODE]).
+VM_APPROACH = 0  # in air: waiting for the tissue's resistance
+VM_ENTERING = 1  # in tissue, search not yet armed
+VM_SEARCH = 2  # looking for the membrane; presses on a perceived rise
+VM_CONTINUE = 3  # pressed: inserting on until the puncture is felt
+VM_HOLD = 4  # puncture felt (after the reaction time): holding the hand
+VM_WITHDRAW = 5  # backing off `withdraw_m`
+VM_DONE = 6  # holding after the withdrawal (or at the end of the path)
+
+_NAN = float("nan")
+
+
+@dataclass(frozen=True, slots=True)
+class VirtualOperatorConfig:
+    """One participant (or, with the `*_spread` fields, the population `person` draws from).
+
+    Units in the names. Spreads are lognormal sigmas (speed, reaction, moves, pauses,
+    strategy, urgency) or normal standard deviations (weber). Literature: force JND (Weber
+    fraction) about 7-10 % (Jones 1989; Pang, Tan & Durlach 1991); simple reaction time to a
+    haptic cue about 0.15-0.3 s (median here 0.25 s).
+    """
+
+    speed_mps: float = 0.002  # intended insertion speed (seed 001 users: a few mm/s)
+    speed_spread: float = 0.25  # between persons (lognormal sigma)
+    speed_jitter: float = 0.10  # move to move (lognormal sigma)
+    move_s: float = 4.0  # median length of one movement
+    pause_s: float = 0.6  # median pause between movements (0 = none)
+    motion_spread: float = 0.5  # lognormal sigma of move and pause lengths
+    effort_n: float = 10.0  # felt force at which the intended speed halves
+    weber_fraction: float = 0.08
+    weber_spread: float = 0.015  # between persons (normal sd), clipped to [0.04, 0.15]
+    abs_threshold_n: float = 0.05  # smallest force change felt at all
+    reaction_median_s: float = 0.25
+    reaction_sigma: float = 0.3  # lognormal sigma (trial to trial)
+    strategy: float = 1.0  # press criterion multiplier; < 1 = conservative (presses on smaller rises)
+    strategy_spread: float = 0.35  # between persons (lognormal sigma)
+    urgency_s: float = 40.0  # the criterion halves after this long searching
+    urgency_spread: float = 0.5
+    perception_s: float = 0.03  # low-pass of the felt force
+    adapt_s: float = 1.5  # adaptation level (reference) tracker time constant
+    envelope_s: float = 4.0  # decay of the recent-peak envelope (drop detection)
+    contact_n: float = 0.3  # felt force that means "in the tissue"
+    arm_s: float = 2.5  # search armed this long after the tissue entry
+    settle_s: float = 0.3  # after an own speed change, rises are not taken for the membrane
+    hold_s: float = 0.5  # after the felt puncture: hold, then withdraw
+    withdraw_m: float = 0.001
+    retract_speed_mps: float = 0.002
+    late_press_prob: float = 0.5  # presses after a felt puncture when it had not pressed yet
+    growth_criterion: float = 5.0  # presses when the felt force has grown by this x the remembered resistance
+
+    def validate(self) -> None:
+        def need(ok: bool, field: str, msg: str) -> None:
+            if not ok:
+                raise ConfigError(f"operator.virtual.{field}: {msg}")
+
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            need(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v), f.name,
+                 "must be a finite number")
+        need(0.0 < self.speed_mps <= 0.010, "speed_mps", "must be in (0, 0.010] m/s")
+        need(0.0 < self.retract_speed_mps <= 0.010, "retract_speed_mps", "must be in (0, 0.010] m/s")
+        for f in ("speed_spread", "speed_jitter", "motion_spread", "weber_spread", "reaction_sigma",
+                  "strategy_spread", "urgency_spread", "pause_s", "arm_s", "settle_s", "hold_s", "withdraw_m"):
+            need(getattr(self, f) >= 0.0, f, "must be >= 0")
+        for f in ("move_s", "effort_n", "abs_threshold_n", "reaction_median_s", "strategy", "urgency_s",
+                  "perception_s", "adapt_s", "envelope_s", "contact_n", "growth_criterion"):
+            need(getattr(self, f) > 0.0, f, "must be > 0")
+        need(0.0 < self.weber_fraction < 1.0, "weber_fraction", "must be in (0, 1)")
+        need(0.0 <= self.late_press_prob <= 1.0, "late_press_prob", "must be in [0, 1]")
+        need(self.withdraw_m <= 0.010, "withdraw_m", "must be <= 0.010 m")
+
+    def person(self, seed: int, index: int) -> "VirtualOperatorConfig":
+        """Participant `index` of the population seeded by `seed`: own speed, Weber fraction,
+        strategy and urgency drawn around this config's values (spreads set to the trial-level
+        ones only). The same (seed, index) always gives the same person."""
+        rng = np.random.default_rng([int(seed), int(index), 0x7E])
+        z = rng.standard_normal(4)
+        return dataclasses.replace(
+            self,
+            speed_mps=float(min(0.008, self.speed_mps * math.exp(self.speed_spread * z[0]))),
+            weber_fraction=float(min(0.15, max(0.04, self.weber_fraction + self.weber_spread * z[1]))),
+            strategy=float(self.strategy * math.exp(self.strategy_spread * z[2])),
+            urgency_s=float(self.urgency_s * math.exp(self.urgency_spread * z[3])),
+            speed_spread=0.0, weber_spread=0.0, strategy_spread=0.0, urgency_spread=0.0,
+        )
+
+
+def pack_virtual_operator(cfg: VirtualOperatorConfig, start_pos_m: float, target_pos_m: float,
+                          seed: int) -> np.ndarray:
+    """Params (shape (N_VO_P,)) for one trial: the person's constants plus every random draw of
+    the trial, from `seed` (reaction times, move/pause lengths, speed factors, late press)."""
+    cfg.validate()
+    rng = np.random.default_rng([int(seed), 0x70])
+    p = np.zeros(N_VO_P)
+    p[VP_SPEED] = cfg.speed_mps
+    p[VP_EFFORT] = cfg.effort_n
+    p[VP_WEBER] = cfg.weber_fraction
+    p[VP_ABS] = cfg.abs_threshold_n
+    p[VP_STRATEGY] = cfg.strategy
+    p[VP_URGENCY] = cfg.urgency_s
+    p[VP_PERC] = cfg.perception_s
+    p[VP_ADAPT] = cfg.adapt_s
+    p[VP_ENV] = cfg.envelope_s
+    p[VP_CONTACT] = cfg.contact_n
+    p[VP_ARM] = cfg.arm_s
+    p[VP_SETTLE] = cfg.settle_s
+    p[VP_HOLD] = cfg.hold_s
+    p[VP_WITHDRAW] = cfg.withdraw_m
+    p[VP_RETRACT] = cfg.retract_speed_mps
+    p[VP_START] = start_pos_m
+    p[VP_TARGET] = target_pos_m
+    p[VP_GROWTH] = cfg.growth_criterion
+    p[VP_LATE_PRESS] = 1.0 if rng.random() < cfg.late_press_prob else 0.0
+    k = VO_DRAWS
+    p[VP_RT0:VP_RT0 + k] = cfg.reaction_median_s * np.exp(cfg.reaction_sigma * rng.standard_normal(k))
+    p[VP_MOVE0:VP_MOVE0 + k] = cfg.move_s * np.exp(cfg.motion_spread * rng.standard_normal(k))
+    p[VP_PAUSE0:VP_PAUSE0 + k] = cfg.pause_s * np.exp(cfg.motion_spread * rng.standard_normal(k))
+    p[VP_SPF0:VP_SPF0 + k] = np.exp(cfg.speed_jitter * rng.standard_normal(k))
+    return p
+
+
+def new_virtual_operator_state() -> np.ndarray:
+    """State (shape (N_VO_S,)); call `virtual_operator_reset(p, s)` before the first step."""
+    return np.zeros(N_VO_S)
+
+
+@njit
+def virtual_operator_reset(p, s):
+    """Back to the start: hand at p[VP_START], at rest, in air, nothing felt or pressed."""
+    for i in range(s.shape[0]):
+        s[i] = 0.0
+    s[VS_POS] = p[VP_START]
+    s[VS_MODE] = VM_APPROACH
+    s[VS_PRESS_IN] = -1.0
+    s[VS_STOP_IN] = -1.0
+    s[VS_PRESS_T] = _NAN
+    s[VS_HOLD_POS] = p[VP_START]
+
+
+@njit
+def _next_reaction(p, s):
+    i = int(s[VS_RT_I])
+    s[VS_RT_I] = i + 1.0
+    return p[VP_RT0 + i % VO_DRAWS]
+
+
+@njit
+def virtual_operator_step(p, s, felt_force_n, hand_pos_m, hand_vel_mps, dt_s):
+    """One step: perceive `felt_force_n` (N, the measured handle force), decide, move.
+
+    Writes the intended hand position/velocity (m, m/s) into s[VS_POS], s[VS_VEL]. Returns 1
+    on the step "membrane detected" is pressed, else 0. `hand_pos_m` (m, NaN = unknown) is
+    where the hand is held when it stops; `hand_vel_mps` is unused (kept for the interface).
+    """
+    s[VS_T] += dt_s
+    f_in = felt_force_n if felt_force_n == felt_force_n else s[VS_F]  # NaN: keep the last percept
+    a = dt_s / p[VP_PERC]
+    s[VS_F] += (a if a < 1.0 else 1.0) * (f_in - s[VS_F])
+    f = s[VS_F]
+    mode = int(s[VS_MODE])
+    s[VS_T_MODE] += dt_s
+    s[VS_T_SETTLE] += dt_s
+    paused = s[VS_PAUSED] != 0.0
+    # Self-caused changes (stopping, resuming) are neither membrane nor puncture: while paused
+    # and for settle_s after resuming, the adaptation level is held at what was felt before the
+    # pause (the person expects the force to come back to it), and the peak envelope restarts.
+    if not paused and s[VS_T_SETTLE] >= p[VP_SETTLE]:
+        # Adaptation level and its trend, a critically damped tracker (dL/dt = T + e/tau,
+        # dT/dt = e/tau^2): a steady ramp (friction growing with depth) is followed without lag,
+        # so what is perceived is a *change* of the force's course, at most ~0.37 x (slope
+        # change) x tau after it happens.
+        tau = p[VP_ADAPT]
+        e = f - s[VS_REF]
+        s[VS_REF] += (s[VS_TREND] + e / tau) * dt_s
+        s[VS_TREND] += e / (tau * tau) * dt_s
+    ref = s[VS_REF]
+    env = s[VS_ENV] * math.exp(-dt_s / p[VP_ENV])
+    s[VS_ENV] = f if (f > env or paused) else env
+    pressed = 0
+
+    # Press countdown (started by a perceived rise, or by a felt puncture without a press).
+    if s[VS_PRESS_IN] >= 0.0:
+        s[VS_PRESS_IN] -= dt_s
+        if s[VS_PRESS_IN] <= 0.0:
+            s[VS_PRESS_IN] = -1.0
+            s[VS_PRESSED] = 1.0
+            s[VS_PRESS_T] = s[VS_T]
+            pressed = 1
+
+    w = p[VP_WEBER]
+    if mode == VM_APPROACH:
+        if f > p[VP_CONTACT]:
+            mode = VM_ENTERING
+            s[VS_T_MODE] = 0.0
+    elif mode == VM_ENTERING:
+        # Armed once the entry's rise has levelled off (the tissue's steady resistance).
+        if s[VS_T_MODE] >= p[VP_ARM] and not paused and f - ref < 0.5 * (w * abs(ref) + p[VP_ABS]):
+            mode = VM_SEARCH
+            s[VS_T_MODE] = 0.0
+            s[VS_T_ARMED] = 0.0
+            s[VS_F0] = ref  # the tissue's resistance as remembered from the start of the search
+    if (mode == VM_SEARCH or mode == VM_CONTINUE) and not paused:
+        s[VS_T_ARMED] += dt_s
+        if mode == VM_SEARCH and s[VS_PRESSED] == 0.0 and s[VS_PRESS_IN] < 0.0:
+            gain = p[VP_STRATEGY] / (1.0 + s[VS_T_ARMED] / p[VP_URGENCY])
+            # A change of the force's course against the adaptation level (the membrane's sharp
+            # rise), or a resistance grown well past the remembered one, which adaptation cannot
+            # remove (a force that keeps growing while one pushes reads as "something is there").
+            f0 = s[VS_F0]
+            grown = s[VS_T_SETTLE] >= p[VP_SETTLE] and f - f0 > gain * (p[VP_GROWTH] * abs(f0) + p[VP_ABS])
+            if grown or f - ref > gain * (w * abs(ref) + p[VP_ABS]):
+                s[VS_PRESS_IN] = _next_reaction(p, s)
+                mode = VM_CONTINUE
+                s[VS_T_MODE] = 0.0
+        # A felt puncture: a fall below the recent peak by a perceivable step.
+        peak = s[VS_ENV]
+        if s[VS_STOP_IN] < 0.0 and peak - f > w * peak + p[VP_ABS]:
+            rt = _next_reaction(p, s)
+            s[VS_STOP_IN] = rt
+            if s[VS_PRESSED] == 0.0 and s[VS_PRESS_IN] < 0.0 and p[VP_LATE_PRESS] != 0.0:
+                s[VS_PRESS_IN] = rt
+    if s[VS_STOP_IN] >= 0.0:
+        s[VS_STOP_IN] -= dt_s
+        if s[VS_STOP_IN] <= 0.0:
+            s[VS_STOP_IN] = -1.0
+            mode = VM_HOLD
+            s[VS_T_MODE] = 0.0
+            s[VS_HOLD_POS] = hand_pos_m if hand_pos_m == hand_pos_m else s[VS_POS]
+            s[VS_POS] = s[VS_HOLD_POS]
+
+    # Motion.
+    vel = 0.0
+    if mode <= VM_CONTINUE:
+        seg = int(s[VS_SEG])
+        s[VS_T_SEG] += dt_s
+        if s[VS_PAUSED] == 0.0:
+            if s[VS_T_SEG] >= p[VP_MOVE0 + seg % VO_DRAWS] and p[VP_PAUSE0 + seg % VO_DRAWS] > 0.0:
+                s[VS_PAUSED] = 1.0
+                s[VS_T_SEG] = 0.0
+                s[VS_T_SETTLE] = 0.0
+        elif s[VS_T_SEG] >= p[VP_PAUSE0 + seg % VO_DRAWS]:
+            s[VS_PAUSED] = 0.0
+            s[VS_T_SEG] = 0.0
+            s[VS_SEG] = seg + 1.0
+            s[VS_T_SETTLE] = 0.0
+        if s[VS_PAUSED] == 0.0:
+            fpos = f if f > 0.0 else 0.0
+            vel = p[VP_SPEED] * p[VP_SPF0 + int(s[VS_SEG]) % VO_DRAWS] / (1.0 + fpos / p[VP_EFFORT])
+        pos = s[VS_POS] + vel * dt_s
+        # The target is where the *hand* should arrive (it lags the intention by force / hand stiffness).
+        at = hand_pos_m if hand_pos_m == hand_pos_m else pos
+        if at >= p[VP_TARGET] or pos >= p[VP_TARGET] + 0.05:
+            pos = s[VS_POS]
+            vel = 0.0
+        s[VS_POS] = pos
+    elif mode == VM_HOLD:
+        if s[VS_T_MODE] >= p[VP_HOLD]:
+            mode = VM_WITHDRAW
+            s[VS_T_MODE] = 0.0
+    elif mode == VM_WITHDRAW:
+        vel = -p[VP_RETRACT]
+        pos = s[VS_POS] + vel * dt_s
+        goal = s[VS_HOLD_POS] - p[VP_WITHDRAW]
+        if pos <= goal:
+            pos = goal
+            vel = 0.0
+            mode = VM_DONE
+        s[VS_POS] = pos
+    s[VS_VEL] = vel
+    s[VS_MODE] = mode
+    return pressed
+
+
+class VirtualOperator:
+    """Operator-policy wrapper (backend/plant/operator.py interface) over the flat functions.
+
+    `pressed` is True on the step the person presses "membrane detected" (False otherwise);
+    state lives only in the arrays `p` and `s` (a compiled loop may hold the same arrays).
+    """
+
+    __slots__ = ("cfg", "p", "s", "pressed")
+
+    def __init__(self, cfg: VirtualOperatorConfig, start_pos_m: float, target_pos_m: float, seed: int) -> None:
+        self.cfg = cfg
+        self.p = pack_virtual_operator(cfg, start_pos_m, target_pos_m, seed)
+        self.s = new_virtual_operator_state()
+        self.pressed = False
+        self.reset()
+
+    @classmethod
+    def from_operator_config(cls, op) -> "VirtualOperator":
+        """From an OperatorConfig with policy "virtual" (`op.virtual` or the default person)."""
+        return cls(op.virtual if op.virtual is not None else VirtualOperatorConfig(),
+                   op.start_pos_m, op.target_pos_m, op.virtual_seed)
+
+    def reset(self) -> None:
+        virtual_operator_reset(self.p, self.s)
+        self.pressed = False
+
+    def update(self, dt_s: float, felt_force_n: float = 0.0, hand_pos_m: float = _NAN,
+               hand_vel_mps: float = 0.0) -> tuple[float, float]:
+        s = self.s
+        self.pressed = virtual_operator_step(self.p, s, felt_force_n, hand_pos_m, hand_vel_mps, dt_s) != 0
+        return s.item(VS_POS), s.item(VS_VEL)
+
+    @property
+    def mode(self) -> int:
+        return int(self.s[VS_MODE])
+
+    @property
+    def press_t_s(self) -> float:
+        """Time since reset (s) of the press, NaN if none yet."""
+        return float(self.s[VS_PRESS_T])

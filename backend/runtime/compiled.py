@@ -1,0 +1,194 @@
+"""The step kernel as compiled code: reading -> safety -> controller -> detectors -> estimator -> rings.
+
+One implementation serves the live loop (runtime/kernel.py calls `sim_pipeline_step` or
+`pipeline_step` once per sample), `simulate`, `evaluate` and studies (`run_path` and
+`run_virtual` advance a whole trial in one compiled call, `run_batch` many trials). Every
+component is a flat-array numba function owned by its module (control/safety.py,
+control/admittance.py, estimation/detectors.py, estimation/friction.py, plant/batch.py,
+plant/virtual_operator.py); this module only joins them and writes the rows.
+
+Arrays: `rd` the reading (backend.types RD_*, shape (N_RD,)); `kc` the kernel counters
+(KC_*, shape (N_KC,)); `rows`/`head` a SAMPLE_DTYPE ring and its int64 row counter (shape
+(1,)), `ev`/`evhead` the EVENT_DTYPE ring; p/s pairs are each component's params and state.
+No clock, no I/O, no allocation per sample. Runs as plain Python under NUMBA_DISABLE_JIT=1.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from backend._jit import njit
+from backend.control.admittance import CS_ALPHA, CS_MODE, CS_X_D, ctrl_reset, ctrl_update
+from backend.control.safety import SS_LIMIT_ALARM, SS_STATE, safety_check, safety_limit
+from backend.estimation.detectors import DS_CHANGED, DS_CONFIDENCE, DS_PHASE, detector_update
+from backend.estimation.friction import ES_DIST, ES_PARAM, ES_TIP, estimator_step
+from backend.plant.batch import sim_step
+from backend.plant.device import V_H, X_H
+from backend.plant.virtual_operator import VM_DONE, VS_MODE, VS_POS, VS_VEL, virtual_operator_step
+from backend.types import (
+    ALARM_PRIORITY, RD_ACT, RD_DEPTH, RD_HAND, RD_POS, RD_SHAFT, RD_T, RD_TIP, RD_TOTAL, RD_TRUE_FRICTION,
+    RD_TRUE_LAYER, RD_TRUE_MEMBRANE, RD_TRUE_PUNCTURES, RD_TRUE_TIP, RD_VEL, AlarmCode, EventKind, SafetyState,
+)
+
+# Kernel counters (kc[...]): samples written, last event seq, presses so far, the actuator
+# command for the next plant step (N), the phase last published.
+KC_N, KC_EVSEQ, KC_PRESSES, KC_CMD, KC_PHASE = 0, 1, 2, 3, 4
+N_KC = 8
+
+_NORMAL = int(SafetyState.NORMAL)
+_EV_ALARM, _EV_PHASE, _EV_PRESS = int(EventKind.ALARM), int(EventKind.PHASE), int(EventKind.PRESS)
+# Alarm priority by code (unknown codes are high priority, as in ALARM_PRIORITY.get(code, 3)).
+_N_CODES = max(int(c) for c in AlarmCode) + 1
+ALARM_PRIORITY_BY_CODE = np.array([float(ALARM_PRIORITY.get(c, 3)) for c in range(_N_CODES)])
+
+
+def new_counters(samples_written: int = 0, last_event_seq: int = 0) -> np.ndarray:
+    """Kernel counters continuing rings that already hold rows (shape (N_KC,))."""
+    kc = np.zeros(N_KC)
+    kc[KC_N] = samples_written
+    kc[KC_EVSEQ] = last_event_seq
+    return kc
+
+
+@njit(inline=True)
+def emit(ev, evhead, kc, rd, kind, code, value, cmd_id):
+    """Append one event for the current sample (loop time, sample seq, position, depth from rd/kc)."""
+    seq = kc[KC_EVSEQ] + 1.0
+    kc[KC_EVSEQ] = seq
+    i = evhead[0]
+    rec = ev[i % ev.shape[0]]
+    rec["seq"] = np.int64(seq)
+    rec["kind"] = kind
+    rec["code"] = code
+    rec["t_s"] = rd[RD_T]
+    rec["sample_seq"] = np.int64(kc[KC_N])
+    rec["pos_m"] = rd[RD_POS]
+    rec["tip_depth_m"] = rd[RD_DEPTH]
+    rec["value"] = value
+    rec["cmd_id"] = cmd_id
+    evhead[0] = i + 1
+
+
+@njit(inline=True)
+def alarm_priority(code):
+    if 0 <= code < ALARM_PRIORITY_BY_CODE.shape[0]:
+        return ALARM_PRIORITY_BY_CODE[code]
+    return 3.0
+
+
+@njit(inline=True)
+def pipeline_step(rd, sfp, sfs, cp, cs, dtp, dts, ep, es, kc, rows, head, ev, evhead, lag_s, dt_s):
+    """Everything after the plant for one reading `rd` (already advanced by the plant).
+
+    Sets kc[KC_CMD] (the next actuator command, N), writes one sample row and any events.
+    `lag_s` is the loop's lateness for this sample (0 offline).
+    """
+    new_alarm = safety_check(sfp, sfs, rd, lag_s)
+    if new_alarm != 0:
+        emit(ev, evhead, kc, rd, _EV_ALARM, new_alarm, alarm_priority(new_alarm), 0)
+    pos = rd[RD_POS]
+    if sfs[SS_STATE] == _NORMAL:
+        f = ctrl_update(cp, cs, rd[RD_HAND], rd[RD_TIP], rd[RD_SHAFT], pos, dt_s)
+    else:
+        f = 0.0
+        if pos - pos == 0.0:
+            ctrl_reset(cp, cs, pos)  # restart from where the needle is once acknowledged
+    cmd = safety_limit(sfp, sfs, f, rd)
+    kc[KC_CMD] = cmd
+    limit_alarm = int(sfs[SS_LIMIT_ALARM])
+    if limit_alarm != 0:  # medium-priority warning: a stroke/velocity limit acted on the command
+        emit(ev, evhead, kc, rd, _EV_ALARM, limit_alarm, alarm_priority(limit_alarm), 0)
+    det_ev = detector_update(dtp, dts, rd[RD_TIP], rd[RD_SHAFT], rd[RD_VEL], dt_s)
+    ph = int(dts[DS_PHASE])
+    # The estimator sees only what a conventional needle's base sensor reads: the total force.
+    est_f = estimator_step(ep, es, rd[RD_TOTAL], rd[RD_DEPTH], ph)
+    n = kc[KC_N] + 1.0
+    kc[KC_N] = n
+    if dts[DS_CHANGED] != 0.0:
+        kc[KC_PHASE] = ph
+        emit(ev, evhead, kc, rd, _EV_PHASE, ph, 0.0, 0)
+        if det_ev != 0:
+            emit(ev, evhead, kc, rd, det_ev, ph, dts[DS_CONFIDENCE], 0)
+    i = head[0]
+    r = rows[i % rows.shape[0]]
+    r["seq"] = np.int64(n)
+    r["t_s"] = rd[RD_T]
+    r["pos_m"] = pos
+    r["vel_mps"] = rd[RD_VEL]
+    r["tip_depth_m"] = rd[RD_DEPTH]
+    r["tip_force_n"] = rd[RD_TIP]
+    r["shaft_force_n"] = rd[RD_SHAFT]
+    r["hand_force_n"] = rd[RD_HAND]
+    r["actuator_force_n"] = rd[RD_ACT]
+    r["command_force_n"] = cmd
+    r["x_d_m"] = cs[CS_X_D]
+    r["phase"] = ph
+    r["safety"] = int(sfs[SS_STATE])
+    r["mode"] = int(cs[CS_MODE])
+    r["alpha"] = cs[CS_ALPHA]
+    r["true_tip_force_n"] = rd[RD_TRUE_TIP]
+    r["true_friction_n"] = rd[RD_TRUE_FRICTION]
+    r["true_layer"] = int(rd[RD_TRUE_LAYER])
+    r["true_membrane_state"] = int(rd[RD_TRUE_MEMBRANE])
+    r["est_friction_n"] = est_f
+    r["est_tip_force_n"] = es[ES_TIP]
+    r["est_disturbance_n"] = es[ES_DIST]
+    r["est_param_n_per_m2"] = es[ES_PARAM]
+    r["est_friction_error_n"] = est_f - rd[RD_SHAFT]
+    r["total_force_n"] = rd[RD_TOTAL]
+    r["true_punctures"] = int(rd[RD_TRUE_PUNCTURES])
+    head[0] = i + 1
+
+
+@njit(inline=True)
+def press(ev, evhead, kc, rd, cmd_id):
+    """Count a "membrane detected" press and publish it (event value = press id)."""
+    kc[KC_PRESSES] += 1.0
+    emit(ev, evhead, kc, rd, _EV_PRESS, 0, kc[KC_PRESSES], cmd_id)
+
+
+@njit(inline=True)
+def sim_pipeline_step(dp, ds, tp, ts, out, sp, ss, noise, meas, rd, path_pos_m, path_vel_mps,
+                      sfp, sfs, cp, cs, dtp, dts, ep, es, kc, rows, head, ev, evhead, lag_s, dt_s):
+    """One full step on the simulated plant: batch.sim_step at the last command, then pipeline_step."""
+    sim_step(dp, ds, tp, ts, out, sp, ss, noise, meas, rd, kc[KC_CMD], path_pos_m, path_vel_mps, dt_s)
+    pipeline_step(rd, sfp, sfs, cp, cs, dtp, dts, ep, es, kc, rows, head, ev, evhead, lag_s, dt_s)
+
+
+@njit
+def run_path(dp, ds, tp, ts, out, sp, ss, noise, meas, rd, path_pos_m, path_vel_mps,
+             sfp, sfs, cp, cs, dtp, dts, ep, es, kc, rows, head, ev, evhead, dt_s):
+    """len(path_pos_m) steps along a precomputed hand path (an operator that ignores what it feels).
+
+    The noise stream must already hold the samples (SimPlant.reserve). Identical, sample by
+    sample, to the same number of sim_pipeline_step calls at lag 0.
+    """
+    for i in range(path_pos_m.shape[0]):
+        sim_pipeline_step(dp, ds, tp, ts, out, sp, ss, noise, meas, rd, path_pos_m[i], path_vel_mps[i],
+                          sfp, sfs, cp, cs, dtp, dts, ep, es, kc, rows, head, ev, evhead, 0.0, dt_s)
+
+
+@njit
+def run_virtual(dp, ds, tp, ts, out, sp, ss, noise, meas, rd, vp, vs, n,
+                sfp, sfs, cp, cs, dtp, dts, ep, es, kc, rows, head, ev, evhead, dt_s, done_hold_s):
+    """Up to n steps with a virtual operator (plant/virtual_operator.py) that reacts to the felt hand force.
+
+    As SimPlant.operator_step + Kernel.step would do it: the operator decides from the last
+    reading, the plant steps, the pipeline runs, then the operator's press is published.
+    With done_hold_s >= 0 the run ends once the operator has been done (withdrawn and
+    holding) for that long (s): nothing the trial is scored on happens after. Returns the
+    number of steps run.
+    """
+    held = -1
+    hold_steps = int(done_hold_s / dt_s + 0.5) if done_hold_s >= 0.0 else -1
+    for i in range(n):
+        pressed = virtual_operator_step(vp, vs, rd[RD_HAND], ds[X_H], ds[V_H], dt_s)
+        sim_pipeline_step(dp, ds, tp, ts, out, sp, ss, noise, meas, rd, vs[VS_POS], vs[VS_VEL],
+                          sfp, sfs, cp, cs, dtp, dts, ep, es, kc, rows, head, ev, evhead, 0.0, dt_s)
+        if pressed != 0:
+            press(ev, evhead, kc, rd, 0)
+        if hold_steps >= 0 and vs[VS_MODE] == VM_DONE:
+            held += 1
+            if held >= hold_steps:
+                return i + 1
+    return n
