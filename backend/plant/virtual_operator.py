@@ -32,9 +32,10 @@ times the remembered resistance) is not a JND but a judgement of a practised use
 some growth with depth; its value is set from seed 001 (under tip+shaft feedback in the
 brain-phantom preset the felt force just before a 15/35/55 mm membrane is about 1.8/3.6/5.6 x the
 search-start level, and Table I puts the median user's false press between the 15 and 55 mm
-cases); its spread between persons comes from `strategy` and `urgency_s`. The search is armed `arm_s` after the felt force first exceeds `contact_n`
-and the entry's rise has levelled off (tissue entry: the surface is known, its resistance is
-not the membrane). While paused and for `settle_s` after resuming, the adaptation level is
+cases; 5 gave more tip+shaft misses at 15 mm without fewer false positives at 35 mm); its
+spread between persons comes from `strategy` and `urgency_s`. The search is armed `arm_s`
+after the felt force first exceeds `contact_n` and the entry's rise has levelled off (tissue
+entry: the surface is known, its resistance is not the membrane). While paused and for `settle_s` after resuming, the adaptation level is
 held at the pre-pause force (the person expects it back) and no drop is taken for a
 puncture: self-caused changes are neither membrane nor puncture.
 
@@ -126,7 +127,7 @@ class VirtualOperatorConfig:
     withdraw_m: float = 0.001
     retract_speed_mps: float = 0.002
     late_press_prob: float = 0.5  # presses after a felt puncture when it had not pressed yet
-    growth_criterion: float = 5.0  # presses when the felt force has grown by this x the remembered resistance
+    growth_criterion: float = 4.0  # presses when the felt force has grown by this x the remembered resistance
 
     def validate(self) -> None:
         def need(ok: bool, field: str, msg: str) -> None:
