@@ -382,7 +382,10 @@ class LoopConfig:
     """Real-time loop: fixed step, catch-up pacing, ring sizes, real-time placement."""
 
     rate_hz: float = 5000.0
-    wake_period_s: float = 0.001
+    # Every 2 steps at 5 kHz: a sample waits at most one wake period plus the OS's wake latency,
+    # so 0.4 ms (not 1 ms) keeps the typical 2-s window's lag p99 at 0.36-0.7 ms instead of
+    # 0.86-1.9 ms on this VM (benchmarks/loop.py --wake-s), for ~2500 wakes/s.
+    wake_period_s: float = 0.0004
     ring_samples: int = 1 << 16  # 13 s at 5 kHz
     ring_events: int = 4096
     stats_window_steps: int = 10000
@@ -528,6 +531,7 @@ class Settings:
             api = dataclasses.replace(api, frame_rate_hz=float(env["NEEDLE_CONSOLE_FRAME_RATE_HZ"]))
         loop = LoopConfig(trace_path=env.get("NEEDLE_CONSOLE_LOOP_TRACE", ""))
         for var, name, kind in (("NEEDLE_CONSOLE_LOOP_SPIN_S", "spin_s", float),
+                                ("NEEDLE_CONSOLE_LOOP_WAKE_S", "wake_period_s", float),
                                 ("NEEDLE_CONSOLE_LOOP_CPU", "cpu", lambda v: None if v.lower() == "none" else int(v))):
             if var in env:
                 loop = dataclasses.replace(loop, **{name: kind(env[var])})

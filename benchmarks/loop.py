@@ -14,7 +14,7 @@ Before the server starts, `gc` times the kernel step offline (private rings) und
 collector policies, which is what the loop's gc.freeze() + gc.disable() rests on.
 
     python benchmarks/loop.py --json out.json [--seconds 10] [--clients 10] [--rest-hz 50]
-        [--frame-rate-hz 60] [--spin-s S] [--cpu N] [--gc-steps 25000]
+        [--frame-rate-hz 60] [--spin-s S] [--wake-s S] [--cpu N] [--gc-steps 25000]
 """
 
 from __future__ import annotations
@@ -264,6 +264,7 @@ def main() -> int:
     ap.add_argument("--rest-hz", type=float, default=50.0)
     ap.add_argument("--frame-rate-hz", type=float, default=60.0, help="the server's stream frame rate")
     ap.add_argument("--spin-s", type=float, default=None, help="loop.spin_s for this run (default: the config's)")
+    ap.add_argument("--wake-s", type=float, default=None, help="loop.wake_period_s for this run (default: the config's)")
     ap.add_argument("--cpu", default=None, help="loop.cpu for this run: an index or 'none' (default: the config's)")
     ap.add_argument("--gc-steps", type=int, default=25000, help="steps per policy of the offline gc study (0 = skip)")
     args = ap.parse_args()
@@ -277,6 +278,8 @@ def main() -> int:
     extra = {"NEEDLE_CONSOLE_FRAME_RATE_HZ": str(args.frame_rate_hz)}
     if args.spin_s is not None:
         extra["NEEDLE_CONSOLE_LOOP_SPIN_S"] = str(args.spin_s)
+    if args.wake_s is not None:
+        extra["NEEDLE_CONSOLE_LOOP_WAKE_S"] = str(args.wake_s)
     if args.cpu is not None:
         extra["NEEDLE_CONSOLE_LOOP_CPU"] = str(args.cpu)
     with backend(extra) as b:

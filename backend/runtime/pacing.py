@@ -16,7 +16,7 @@ The live loop passes None: there every missed step is run and its lateness count
 Wakes (`Pacer.next_wake_s`) sit on a grid of loop time: the loop sleeps until the step whose
 number is the next multiple of `wake_steps` is due, then runs every due step; so at 5 kHz and
 1 ms wakes each wake runs 5 steps whose lags are 0.8, 0.6, 0.4, 0.2 and 0 ms plus the wake's
-own lateness. `WakeTrace` keeps histograms of wake gaps and wake lateness (the OS side) and of
+own lateness (the default 0.4 ms wake: 2 steps, 0.2 and 0 ms). `WakeTrace` keeps histograms of wake gaps and wake lateness (the OS side) and of
 the loop's own work between wakes (commands, steps, statistics), and the worst stalls with
 what preceded them, so a loop-overrun alarm can be traced to its cause.
 """
