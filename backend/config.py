@@ -42,6 +42,9 @@ class LayerConfig:
     thickness_m: float = 0.080
     front_stiffness_n_per_m: float = 20.0
     front_stiffening_n_per_m2: float = 2.0e4
+    # Kelvin-Voigt front: while the front tents, it also resists with front_damping * tip velocity
+    # (advancing only; the front never pulls). Rupture stays set by the elastic part.
+    front_damping_n_s_per_m: float = 0.0
     rupture_force_n: float = 0.15
     rupture_gap_m: float = 0.0
     cutting_force_n: float = 0.12
@@ -57,7 +60,8 @@ class LayerConfig:
 
     def validate(self, name: str = "layer") -> None:
         _require(self.thickness_m > 0.0, f"{name}.thickness_m", "must be > 0")
-        for f in ("front_stiffness_n_per_m", "front_stiffening_n_per_m2", "rupture_force_n", "rupture_gap_m",
+        for f in ("front_stiffness_n_per_m", "front_stiffening_n_per_m2", "front_damping_n_s_per_m",
+                  "rupture_force_n", "rupture_gap_m",
                   "cutting_force_n", "cutting_damping_n_s_per_m", "friction_n_per_m", "shaft_grip_n",
                   "fibre_spacing_m", "fibre_stiffness_n_per_m", "fibre_rupture_force_n"):
             v = getattr(self, f)

@@ -42,8 +42,8 @@ T_EXF, T_EXF_S, T_EXR, T_EXR_S, T_NL, T_NF, T_THICK = 6, 7, 8, 9, 10, 11, 12
 T_LAYERS = 16
 # Layer table columns.
 L_START, L_END, L_K1, L_K2, L_RUP, L_GAP, L_FCUT, L_S = 0, 1, 2, 3, 4, 5, 6, 7
-L_FRIC, L_RELAX, L_GRIP, L_GRIP_RELAX, L_MEMB = 8, 9, 10, 11, 12
-LW = 13
+L_FRIC, L_RELAX, L_GRIP, L_GRIP_RELAX, L_MEMB, L_FDAMP = 8, 9, 10, 11, 12, 13
+LW = 14
 FW = 3  # fibre table: position, stiffness, rupture force
 F_POS, F_K, F_RUP = 0, 1, 2
 
@@ -62,7 +62,8 @@ def pack_tissue(cfg: TissueConfig, tip_to_shaft_m: float) -> np.ndarray:
         start, end = top, top + lay.thickness_m
         rows.append((start, end, lay.front_stiffness_n_per_m, lay.front_stiffening_n_per_m2, lay.rupture_force_n,
                      lay.rupture_gap_m, lay.cutting_force_n, lay.cutting_damping_n_s_per_m, lay.friction_n_per_m,
-                     lay.friction_relax_s, lay.shaft_grip_n, lay.grip_relax_s, 1.0 if lay.membrane else 0.0))
+                     lay.friction_relax_s, lay.shaft_grip_n, lay.grip_relax_s, 1.0 if lay.membrane else 0.0,
+                     lay.front_damping_n_s_per_m))
         if lay.fibre_spacing_m > 0.0:
             pos = start + 0.5 * lay.fibre_spacing_m
             while pos < end:
@@ -119,7 +120,8 @@ def layer_at(tp, depth_m):
 
 @njit
 def tip_force(tp, ts, depth_m, vel_mps):
-    """Tissue force on the inner needle tip: (elastic front force N, cutting force N, d cutting/d v N s/m).
+    """Tissue force on the inner needle tip: (elastic front force N, rate-dependent force N — cutting,
+    plus a tenting front's damping — and its d/d v, N s/m).
 
     depth_m: tip below the undeformed surface (negative in air); vel_mps: tip velocity. Pure read.
     """
@@ -128,15 +130,18 @@ def tip_force(tp, ts, depth_m, vel_mps):
     nl = int(tp[T_NL])
     k = int(ts[S_FRONT])
     f_el = 0.0
+    c_front = 0.0  # Kelvin-Voigt damping of a tenting front (N s/m), advancing only
     if k < nl:
         u = depth_m - _lay(tp, k, L_START)
         if u > 0.0 and _lay(tp, k, L_RUP) > 0.0:
             f_el = (_lay(tp, k, L_K1) + _lay(tp, k, L_K2) * u) * u
+            if vel_mps > 0.0:
+                c_front = _lay(tp, k, L_FDAMP)
     if k == 0 or vel_mps <= 0.0 or depth_m >= tp[T_THICK]:
-        return f_el, 0.0, 0.0
+        return f_el, c_front * vel_mps, c_front
     if f_el > 0.0:  # tenting an inner front: the tissue around the tip still resists cutting
         cut, dcut = _cutting(tp, k - 1, vel_mps)
-        return f_el, cut, dcut
+        return f_el, cut + c_front * vel_mps, dcut + c_front
     if depth_m < ts[S_CUT] - 1e-6 or depth_m < ts[S_GAP_END]:
         return f_el, 0.0, 0.0  # inside the cut channel or crossing the tear: nothing to cut
     j = layer_at(tp, depth_m)

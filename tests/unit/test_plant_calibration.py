@@ -155,15 +155,24 @@ def test_pork_ribs_phase_I_puncture_at_5mm_with_no_friction(pork):
     i_p = _rupture_index(tr, 1)
     assert 0.004 <= tr["tip_depth_m"][i_p] <= 0.006
     assert np.all(tr["true_friction_n"][:i_p] == 0.0)
+    depth = tr["tip_depth_m"][: i_p - 25]
     f1 = tr["total_force_n"][: i_p - 25]
-    half = tr["tip_depth_m"][: i_p - 25] < 0.0025
-    # Non-linear rise: the second half of the indentation gains more force than the first.
-    assert f1[~half].max() - f1[half].max() > 1.5 * (f1[half].max() - f1[0])
-    # Seed 000 Table 2: the paper's estimator (friction -> lam - s*xdot, s*xdot = 0.59 N) errs by
-    # at most -0.13 N in phase I, so the force before the puncture stays <= 0.72 N; it then drops
-    # to the phase II cutting level (0.5 N, "all the forces reduced sharply").
-    peak = tr["true_tip_force_n"][:i_p + 1].max()
-    assert 0.6 < peak <= 0.73
+    true_tip = tr["true_tip_force_n"][: i_p + 1]
+    # Seed 000 Table 2: the paper's estimator (friction -> lam - s*xdot, s*xdot = 0.59 N, eq. 3)
+    # errs by -0.05 N on average and at most -0.13 N in phase I, so the force stays within
+    # 0.59 +- 0.13 N from contact to the puncture: the skin resists viscously from contact on
+    # (0.46 N at 3 mm/s), then "all the forces reduced sharply" to the phase II cutting level.
+    settled = tr["tip_depth_m"][: i_p + 1] > 0.0005
+    assert 0.44 <= true_tip[settled].min() and true_tip[settled].max() <= 0.73
+    assert 0.6 < true_tip.max() <= 0.73
+    # Non-linear rise on top of the viscous step: from the force just after contact, the second
+    # half of the indentation gains more force than the first (seed 000 phase I).
+    # (Means over 0.2 mm of indentation, about 330 samples: the base sensor's noise averages out.)
+    def at(u_m: float) -> float:
+        return float(f1[(depth > u_m - 0.0002) & (depth <= u_m)].mean())
+
+    u_end = float(depth[-1])
+    assert at(u_end) - at(0.0025) > 1.5 * (at(0.0025) - at(0.0003))
 
 
 def test_pork_ribs_phase_II_tip_force_and_fibre_rupture_peaks(pork):
