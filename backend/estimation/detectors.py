@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from backend._jit import njit
 from backend.estimation.phases import (  # noqa: F401 - re-exported: the detector's flat-array API
-    DS_CHANGED, DS_CONFIDENCE, DS_EVENT, DS_EVIDENCE, DS_PHASE, N_DET_P, N_DET_S, PHASES, PhaseConfig,
+    DS_CHANGED, DS_CONFIDENCE, DS_EVENT, DS_EVIDENCE, DS_PHASE, N_DET_P, N_DET_S, PHASES, DetectorArrays, PhaseConfig,
     detector_reset, new_detector_state, pack_detector, tracker_update,
 )
 from backend.types import EventKind, Phase
@@ -60,7 +60,7 @@ def detector_update(p, s, tip_force_n, shaft_force_n, vel_mps, dt_s):
     return ev
 
 
-class InsertionDetector:
+class InsertionDetector(DetectorArrays):
     """Phase tracker + detections; `update` once per sample. A thin wrapper over `detector_update`.
 
     Holds `p` (N_DET_P,) and `s` (N_DET_S,), the arrays a compiled pipeline may share. After
@@ -68,24 +68,11 @@ class InsertionDetector:
     `event` (EventKind code or 0) and `confidence` of the last detection.
     """
 
-    __slots__ = ("cfg", "p", "s")
-
-    def __init__(self, cfg: PhaseConfig | None = None) -> None:
-        self.cfg = cfg or PhaseConfig()
-        self.p = pack_detector(self.cfg)
-        self.s = new_detector_state()
-        self.reset()
-
-    def reset(self) -> None:
-        detector_reset(self.p, self.s)
+    __slots__ = ()
 
     def update(self, tip_force_n: float, shaft_force_n: float, vel_mps: float, dt_s: float) -> int:
         """Feed measured tip/shaft force (N) and velocity (m/s); returns the detected EventKind code or 0."""
         return detector_update(self.p, self.s, float(tip_force_n), float(shaft_force_n), float(vel_mps), float(dt_s))
-
-    @property
-    def phase(self) -> Phase:
-        return PHASES[int(self.s[DS_PHASE])]
 
     @property
     def changed(self) -> bool:

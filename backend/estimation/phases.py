@@ -208,8 +208,9 @@ def tracker_update(p, s, tip_force_n, shaft_force_n, vel_mps, dt_s):
     return ph
 
 
-class PhaseTracker:
-    """The tracker alone on its own arrays `p`, `s` (a thin wrapper over `tracker_update`)."""
+class DetectorArrays:
+    """The params `p` (N_DET_P,) and state `s` (N_DET_S,) of one tracker/detector, the arrays a
+    compiled pipeline may share; subclasses add the per-sample call."""
 
     __slots__ = ("cfg", "p", "s")
 
@@ -225,6 +226,12 @@ class PhaseTracker:
     @property
     def phase(self) -> Phase:
         return PHASES[int(self.s[DS_PHASE])]
+
+
+class PhaseTracker(DetectorArrays):
+    """The tracker alone on its own arrays `p`, `s` (a thin wrapper over `tracker_update`)."""
+
+    __slots__ = ()
 
     @property
     def evidence(self) -> float:

@@ -26,13 +26,16 @@ SETTLE_S = 3.0  # simulated after the operator's path ends (the hand lags, frict
 
 @dataclasses.dataclass(frozen=True, slots=True)
 class Trial:
-    """One offline run: `samples` (SAMPLE_DTYPE rows, one per step), `events` (EVENT_DTYPE),
-    `punctures` (fronts ruptured so far, per step: the ring's `true_punctures` column)."""
+    """One offline run: `samples` (SAMPLE_DTYPE rows, one per step), `events` (EVENT_DTYPE)."""
 
     settings: Settings
     samples: np.ndarray
     events: np.ndarray
-    punctures: np.ndarray
+
+    @property
+    def punctures(self) -> np.ndarray:
+        """Fronts ruptured so far, per step (ground truth: the `true_punctures` column)."""
+        return self.samples["true_punctures"]
 
 
 def default_seconds(settings: Settings) -> float:
@@ -61,8 +64,7 @@ def run_trial(settings: Settings, seconds: float, done_hold_s: float | None = No
     evs, _, lost = events.read(0)
     if lost:
         raise RuntimeError(f"simulate: more than {_EVENTS} events in one trial")
-    rows = samples.rows[:n]
-    return Trial(settings, rows, evs, rows["true_punctures"])
+    return Trial(settings, samples.rows[:n], evs)
 
 
 def run_batch(settings: list[Settings], seconds: list[float]) -> list[Trial]:
