@@ -19,17 +19,21 @@ import os
 from pathlib import Path
 
 try:
+    from numba import config as _numba_config
     from numba import njit as _numba_njit
 except ImportError:  # pragma: no cover - numba is a declared dependency
-    _numba_njit = None
+    _numba_njit = _numba_config = None
+
+# False when the kernels run as plain Python (no numba, or NUMBA_DISABLE_JIT=1).
+COMPILED = _numba_njit is not None and not _numba_config.DISABLE_JIT
 
 _HERE = Path(__file__).resolve().parent  # backend/
 # Modules (paths under backend/, no .py) whose njit functions call each other across files.
 KERNEL_MODULES = (
     "_jit",
-    "plant/tissue", "plant/device", "plant/sensors", "plant/batch",
+    "plant/noise", "plant/tissue", "plant/device", "plant/sensors", "plant/batch",
     "control/safety", "control/admittance",
-    "plant/virtual_operator",
+    "plant/virtual_operator", "plant/operator",
     "estimation/observer", "estimation/rls", "estimation/friction", "estimation/phases", "estimation/detectors",
     "runtime/compiled",
 )
@@ -70,7 +74,14 @@ if _numba_njit is not None and not os.environ.get("NUMBA_CACHE_DIR"):
 
 
 def njit(fn=None, *, inline: bool = False):
-    """`@njit` or `@njit(inline=True)`.
+    """`@njit` or `@njit(inline=True)`: nopython, cached, and without numba's reference counting (NRT).
+
+    Why no NRT: the kernels only read and write arrays their callers allocated, never create
+    one, and with NRT every array argument of every non-inlined call costs an atomic
+    increment and decrement. Profiled (perf) on the 5 kHz step, those were ~60 % of its
+    time: the compiled trial loop went from 0.95 to 0.32 us per step without them. The price is that a
+    kernel cannot allocate or slice arrays (numba refuses to compile it: "NRT required"),
+    so copies are written as loops.
 
     inline=True makes numba inline the function's IR into every compiled caller. For small
     leaf kernels on arrays (observer_step, rls_update, tracker_update): LLVM stops inlining a
@@ -81,4 +92,4 @@ def njit(fn=None, *, inline: bool = False):
         return lambda f: njit(f, inline=inline)
     if _numba_njit is None:
         return fn
-    return _numba_njit(cache=True, inline="always" if inline else "never")(fn)
+    return _numba_njit(cache=True, _nrt=False, inline="always" if inline else "never")(fn)

@@ -5,16 +5,16 @@ path from 15 mm above the surface to 70 mm deep, 45.5 s simulated at dt = 0.2 ms
   live_step   SimPlant.step per sample from Python (the 5 kHz loop's path: operator policy,
               device.step, sensor noise/saturation/encoder into the Reading)
   compiled    SimPlant.run: the full plant (the same batch.plant_step = device.step +
-              sensors.measure: noise from the pre-drawn stream, saturation, encoder) with the
-              loop compiled too; the operator path and the noise are generated inside the
-              timed call. Gives the same readings as live_step for the same seed
-              (tests/unit/test_plant_device.py).
+              sensors.measure: noise drawn in the step, saturation, encoder) with the loop
+              compiled too; the operator path is generated inside the timed call. Gives the
+              same readings as live_step for the same seed (tests/unit/test_plant_device.py).
   kernel_step the full Kernel.step per sample from Python (plant + safety + controller +
               detectors + estimator + ring write, one compiled call each): the live loop's path
               (a shorter 10 s slice)
   simulate    `needle-console simulate`'s run_trial: one 30 s trial through Kernel.run, the
               same compiled step in one compiled loop (issue 6 goal >= 800x real time)
-Best of 3 runs each (compile time excluded by a warm-up).
+Best of 3 runs each (compile time excluded by a warm-up); `simulate_wall_s_runs` lists all
+three (the first may pay for fresh memory: a page fault costs ~10 us per 4 KB on this VM).
 
     python benchmarks/plant.py --json out.json
 """
@@ -45,14 +45,19 @@ def trial_settings() -> Settings:
                      operator=dataclasses.replace(s.operator, policy="constant"))
 
 
-def best_of(fn, runs: int = 3) -> float:
-    fn()  # warm-up (numba compiles or loads its cache)
-    best = float("inf")
+def timed(fn, runs: int = 3) -> list[float]:
+    """Wall times (s) of `runs` calls after one warm-up call (numba compiles or loads its cache)."""
+    fn()
+    out = []
     for _ in range(runs):
         t0 = time.perf_counter()
         fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def best_of(fn, runs: int = 3) -> float:
+    return min(timed(fn, runs))
 
 
 def main() -> int:
@@ -95,7 +100,8 @@ def main() -> int:
     t_comp = best_of(compiled)
     ruptures_comp = compiled().reading.true_punctures
     t_kernel = best_of(kernel_step, runs=1)
-    t_sim = best_of(lambda: run_trial(s, sim_s))
+    sim_runs = timed(lambda: run_trial(s, sim_s), runs=5)
+    t_sim = min(sim_runs)
     result = {
         "benchmark": "plant",
         "trial": "brain-phantom, 0.8 mm membrane at 35 mm, constant 2 mm/s hand path, dt 0.2 ms",
@@ -116,6 +122,8 @@ def main() -> int:
         "simulate_wall_s": t_sim,
         "simulate_realtime_factor": sim_s / t_sim,
         "simulate_step_us": 1e6 * t_sim / (sim_s / dt),
+        "simulate_wall_s_runs": sim_runs,
+        "simulate_realtime_factor_median": sim_s / sorted(sim_runs)[len(sim_runs) // 2],
     }
     write_result(args.json, result)
     return 0

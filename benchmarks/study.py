@@ -40,7 +40,8 @@ def main() -> int:
     load0 = os.getloadavg()
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.workers) as ex:
-        results = study.run_jobs(jobs, ex, study.Progress(len(jobs), "study benchmark"))
+        results = study.run_jobs(jobs, ex, study.Progress(len(jobs), "study benchmark"),
+                                 study.chunk_size(len(jobs), args.workers))
     wall = time.perf_counter() - t0
     dt = base.loop.dt_s
     simulated = sum(r["t_end_s"] for r in results)

@@ -8,7 +8,11 @@ carriage follows it exactly (seed 000's motorised stage).
 
 from __future__ import annotations
 
+import numpy as np
+
+from backend._jit import njit
 from backend.config import OperatorConfig
+from backend.plant.virtual_operator import KIND_VIRTUAL, VirtualOperator, virtual_operator_step
 
 ADVANCE, PAUSE_IN, RETRACT, PAUSE_OUT = 0, 1, 2, 3
 _NAN = float("nan")
@@ -16,111 +20,169 @@ _NAN = float("nan")
 # rupture rings for ~0.1 s (the hand and carriage settle), and is one event, not several.
 PUNCTURE_REFRACTORY_S = 0.5
 
-
-class CyclingOperator:
-    """Advance at constant speed to a target, pause, retract, pause, repeat (the live demo)."""
-
-    __slots__ = ("cfg", "pos_m", "vel_mps", "state", "timer_s")
-
-    def __init__(self, cfg: OperatorConfig) -> None:
-        self.cfg = cfg
-        self.reset()
-
-    def reset(self) -> None:
-        self.pos_m = self.cfg.start_pos_m
-        self.vel_mps = 0.0
-        self.state = ADVANCE
-        self.timer_s = 0.0
-
-    def update(self, dt_s: float, felt_force_n: float = 0.0, hand_pos_m: float = _NAN,
-               hand_vel_mps: float = 0.0) -> tuple[float, float]:
-        cfg = self.cfg
-        st = self.state
-        if st == ADVANCE:
-            self.vel_mps = cfg.speed_mps
-            self.pos_m += cfg.speed_mps * dt_s
-            if self.pos_m >= cfg.target_pos_m:
-                self.pos_m = cfg.target_pos_m
-                self.state, self.timer_s = PAUSE_IN, 0.0
-        elif st == RETRACT:
-            self.vel_mps = -cfg.retract_speed_mps
-            self.pos_m -= cfg.retract_speed_mps * dt_s
-            if self.pos_m <= cfg.start_pos_m:
-                self.pos_m = cfg.start_pos_m
-                self.state, self.timer_s = PAUSE_OUT, 0.0
-        else:
-            self.vel_mps = 0.0
-            self.timer_s += dt_s
-            if self.timer_s >= cfg.pause_s:
-                self.state = RETRACT if st == PAUSE_IN else ADVANCE
-        return self.pos_m, self.vel_mps
+# Policy kinds (p[OP_KIND]) that run as flat-array functions, in the compiled kernel too.
+OK_CYCLE, OK_CONSTANT, OK_MPM, OK_STAGE, OK_STOP, OK_VIRTUAL = 0, 1, 2, 3, 4, int(KIND_VIRTUAL)
+POLICY_KINDS = {"cycle": OK_CYCLE, "constant": OK_CONSTANT, "move-pause-move": OK_MPM, "stage": OK_STAGE,
+                "stop-after-puncture": OK_STOP, "virtual": OK_VIRTUAL}
+# Parameters p[...] (SI units): kind, speeds, start and end of the path, pause and move
+# lengths, the felt-puncture surge (low-pass time s, threshold m/s), reaction time, punctures to stop at.
+(OP_KIND, OP_SPEED, OP_RETRACT, OP_START, OP_END, OP_PAUSE, OP_MOVE, OP_SURGE_S, OP_SURGE_MPS, OP_REACTION,
+ OP_STOP_N) = range(11)
+N_OP_P = 11
+# State s[...]: the intended position (m) and velocity (m/s) first, as for the virtual
+# operator (VS_POS, VS_VEL); then the cycle's phase (ADVANCE...) or "stopped" (1.0), a timer
+# (cycle: time in the pause; others: time since reset, s), the low-passed surge (m/s), the
+# refractory and reaction countdowns (s), punctures felt.
+OS_POS, OS_VEL, OS_STATE, OS_TIMER, OS_SURGE, OS_REFR, OS_STOP_IN, OS_FELT = range(8)
+N_OP_S = 8
 
 
-class ConstantOperator:
-    """Advance at `speed_mps` from `start_pos_m` to `target_pos_m`, then hold.
+def pack_operator(cfg: OperatorConfig) -> np.ndarray:
+    """Flatten a validated OperatorConfig (a policy that is not manual or virtual) into `p`."""
+    p = np.zeros(N_OP_P)
+    p[OP_KIND] = POLICY_KINDS[cfg.policy]
+    p[OP_SPEED], p[OP_RETRACT] = cfg.speed_mps, cfg.retract_speed_mps
+    p[OP_START] = cfg.start_pos_m
+    p[OP_END] = cfg.start_pos_m + cfg.travel_m if cfg.policy == "stage" else cfg.target_pos_m
+    p[OP_PAUSE], p[OP_MOVE] = cfg.pause_s, cfg.move_s
+    p[OP_SURGE_S], p[OP_SURGE_MPS] = cfg.puncture_surge_s, cfg.puncture_surge_mps
+    p[OP_REACTION], p[OP_STOP_N] = cfg.reaction_s, cfg.stop_after_punctures
+    return p
 
+
+@njit
+def path_operator_reset(p, s):
+    s[:] = 0.0
+    s[OS_POS] = p[OP_START]
+    s[OS_STOP_IN] = -1.0
+
+
+@njit
+def _cycle_step(p, s, dt_s):
+    """Advance at constant speed to the target, pause, retract, pause, repeat (the live demo)."""
+    st = s[OS_STATE]
+    if st == ADVANCE:
+        s[OS_VEL] = p[OP_SPEED]
+        s[OS_POS] += p[OP_SPEED] * dt_s
+        if s[OS_POS] >= p[OP_END]:
+            s[OS_POS] = p[OP_END]
+            s[OS_STATE], s[OS_TIMER] = PAUSE_IN, 0.0
+    elif st == RETRACT:
+        s[OS_VEL] = -p[OP_RETRACT]
+        s[OS_POS] -= p[OP_RETRACT] * dt_s
+        if s[OS_POS] <= p[OP_START]:
+            s[OS_POS] = p[OP_START]
+            s[OS_STATE], s[OS_TIMER] = PAUSE_OUT, 0.0
+    else:
+        s[OS_VEL] = 0.0
+        s[OS_TIMER] += dt_s
+        if s[OS_TIMER] >= p[OP_PAUSE]:
+            s[OS_STATE] = RETRACT if st == PAUSE_IN else ADVANCE
+
+
+@njit
+def path_operator_step(p, s, hand_pos_m, hand_vel_mps, dt_s):
+    """One step of a path policy: writes the intended hand position/velocity to s[OS_POS], s[OS_VEL].
+
+    `constant` advances at `speed_mps` from `start_pos_m` to `target_pos_m`, then holds;
     `move-pause-move` (seed 001: "repeated nearly constant velocity movements") moves for
     `move_s`, pauses `pause_s`, and repeats. `stop-after-puncture`: a felt puncture is the
     sudden forward jump when the tissue gives way -- the hand, pushing against the
     resistance through the spring of its own arm, is carried ahead of where it means to go:
-    the hand velocity minus the intended velocity, low-passed over `puncture_surge_s`,
+    the hand velocity (m/s) minus the intended velocity, low-passed over `puncture_surge_s`,
     exceeds `puncture_surge_mps`. `reaction_s` after the `stop_after_punctures`-th one the
     operator stops advancing and holds the hand where it is (intended velocity 0, intended
-    position = the hand's position then). Why not the force drop: under admittance control
-    the felt force falls only 14-63 % at a membrane rupture (alpha 3-9, both modes) while
-    noise and the hand's own dynamics give drops of up to 46 % elsewhere; the surge is
+    position = the hand's position `hand_pos_m` then). Why not the force drop: under admittance
+    control the felt force falls only 14-63 % at a membrane rupture (alpha 3-9, both modes)
+    while noise and the hand's own dynamics give drops of up to 46 % elsewhere; the surge is
     >= 9 mm/s at every rupture and <= 3 mm/s elsewhere (tests/unit/test_plant_operator.py).
     `stage` is the constant path driven by seed 000's motorised stage for `travel_m`.
     """
+    kind = int(p[OP_KIND])
+    if kind == OK_CYCLE:
+        _cycle_step(p, s, dt_s)
+        return
+    s[OS_TIMER] += dt_s
+    stopped = s[OS_STATE] != 0.0
+    moving = not stopped
+    if kind == OK_MPM:
+        moving = (s[OS_TIMER] % (p[OP_MOVE] + p[OP_PAUSE])) < p[OP_MOVE]
+    elif kind == OK_STOP and not stopped:
+        a = dt_s / p[OP_SURGE_S] if dt_s < p[OP_SURGE_S] else 1.0
+        s[OS_SURGE] += a * (hand_vel_mps - s[OS_VEL] - s[OS_SURGE])
+        s[OS_REFR] -= dt_s
+        if s[OS_STOP_IN] < 0.0 and s[OS_REFR] <= 0.0 and s[OS_SURGE] > p[OP_SURGE_MPS]:
+            s[OS_FELT] += 1.0
+            s[OS_REFR] = PUNCTURE_REFRACTORY_S
+            if s[OS_FELT] >= p[OP_STOP_N]:
+                s[OS_STOP_IN] = p[OP_REACTION]
+        if s[OS_STOP_IN] >= 0.0:
+            s[OS_STOP_IN] -= dt_s
+            if s[OS_STOP_IN] <= 0.0:
+                s[OS_STATE] = 1.0
+                moving = False
+                if hand_pos_m == hand_pos_m:  # hold the hand where it is
+                    s[OS_POS] = hand_pos_m
+    end = p[OP_END]
+    if moving and s[OS_POS] < end:
+        s[OS_VEL] = p[OP_SPEED]
+        s[OS_POS] = min(s[OS_POS] + p[OP_SPEED] * dt_s, end)
+    else:
+        s[OS_VEL] = 0.0
 
-    __slots__ = ("cfg", "policy", "pos_m", "vel_mps", "t_s", "end_m", "surge_mps", "refractory_s", "stop_in_s",
-                 "stopped", "felt_punctures")
+
+@njit(inline=True)
+def operator_step(p, s, felt_force_n, hand_pos_m, hand_vel_mps, dt_s):
+    """One step of any compiled policy (p[OP_KIND]; the virtual participant's p has OK_VIRTUAL
+    there): intended position/velocity into s[0], s[1]; returns 1 on a "membrane detected" press."""
+    if int(p[OP_KIND]) == OK_VIRTUAL:
+        return virtual_operator_step(p, s, felt_force_n, hand_pos_m, hand_vel_mps, dt_s)
+    path_operator_step(p, s, hand_pos_m, hand_vel_mps, dt_s)
+    return 0
+
+
+class PathOperator:
+    """Operator-policy wrapper over the flat path functions (cycle, constant, move-pause-move,
+    stage, stop-after-puncture): state lives only in `p` and `s`, which a compiled loop may hold."""
+
+    __slots__ = ("cfg", "policy", "p", "s", "pressed")
 
     def __init__(self, cfg: OperatorConfig) -> None:
         self.cfg = cfg
         self.policy = cfg.policy
-        self.end_m = cfg.start_pos_m + cfg.travel_m if cfg.policy == "stage" else cfg.target_pos_m
+        self.p = pack_operator(cfg)
+        self.s = np.zeros(N_OP_S)
+        self.pressed = False
         self.reset()
 
     def reset(self) -> None:
-        self.pos_m = self.cfg.start_pos_m
-        self.vel_mps = 0.0
-        self.t_s = 0.0
-        self.surge_mps = 0.0
-        self.refractory_s = 0.0
-        self.stop_in_s = -1.0
-        self.stopped = False
-        self.felt_punctures = 0
+        path_operator_reset(self.p, self.s)
 
     def update(self, dt_s: float, felt_force_n: float = 0.0, hand_pos_m: float = _NAN,
                hand_vel_mps: float = 0.0) -> tuple[float, float]:
-        cfg = self.cfg
-        self.t_s += dt_s
-        moving = not self.stopped
-        if self.policy == "move-pause-move":
-            moving = (self.t_s % (cfg.move_s + cfg.pause_s)) < cfg.move_s
-        elif self.policy == "stop-after-puncture" and not self.stopped:
-            a = dt_s / cfg.puncture_surge_s if dt_s < cfg.puncture_surge_s else 1.0
-            self.surge_mps += a * (hand_vel_mps - self.vel_mps - self.surge_mps)
-            self.refractory_s -= dt_s
-            if self.stop_in_s < 0.0 and self.refractory_s <= 0.0 and self.surge_mps > cfg.puncture_surge_mps:
-                self.felt_punctures += 1
-                self.refractory_s = PUNCTURE_REFRACTORY_S
-                if self.felt_punctures >= cfg.stop_after_punctures:
-                    self.stop_in_s = cfg.reaction_s
-            if self.stop_in_s >= 0.0:
-                self.stop_in_s -= dt_s
-                if self.stop_in_s <= 0.0:
-                    self.stopped = True
-                    moving = False
-                    if hand_pos_m == hand_pos_m:  # hold the hand where it is
-                        self.pos_m = hand_pos_m
-        if moving and self.pos_m < self.end_m:
-            self.vel_mps = cfg.speed_mps
-            self.pos_m = min(self.pos_m + cfg.speed_mps * dt_s, self.end_m)
-        else:
-            self.vel_mps = 0.0
-        return self.pos_m, self.vel_mps
+        s = self.s
+        path_operator_step(self.p, s, hand_pos_m, hand_vel_mps, dt_s)
+        return s.item(OS_POS), s.item(OS_VEL)
+
+    @property
+    def pos_m(self) -> float:
+        return float(self.s[OS_POS])
+
+    @property
+    def vel_mps(self) -> float:
+        return float(self.s[OS_VEL])
+
+    @property
+    def stopped(self) -> bool:
+        """stop-after-puncture: the operator has stopped advancing."""
+        return self.policy != "cycle" and self.s[OS_STATE] != 0.0
+
+    @property
+    def felt_punctures(self) -> int:
+        return int(self.s[OS_FELT])
+
+
+CyclingOperator = ConstantOperator = PathOperator  # the names the policies had as separate classes
 
 
 class ManualOperator:
@@ -151,13 +213,9 @@ class ManualOperator:
 
 
 def make_operator(cfg: OperatorConfig):
-    """The policy object for `cfg.policy` (validated)."""
-    if cfg.policy == "cycle":
-        return CyclingOperator(cfg)
+    """The policy object for `cfg.policy` (validated): a ManualOperator, a VirtualOperator or a PathOperator."""
     if cfg.policy == "manual":
         return ManualOperator(cfg)
     if cfg.policy == "virtual":
-        from backend.plant.virtual_operator import VirtualOperator
-
         return VirtualOperator.from_operator_config(cfg)
-    return ConstantOperator(cfg)
+    return PathOperator(cfg)

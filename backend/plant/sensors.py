@@ -2,9 +2,9 @@
 
 One flat-array function (numba-compiled when available, plain Python otherwise) used both by
 the live SimPlant.step and by the compiled multi-step loop in plant/batch.py, so both give
-the same readings for the same seed. Noise comes from a pre-drawn stream of standard
-normals (`noise_stream`), consumed in a fixed order per sample: tip, shaft, hand, actuator
-(coaxial) or total, hand, actuator (conventional needle: one base sensor, tip/shaft NaN).
+the same readings for the same seed. Noise: standard normals drawn in the step from the
+plant's generator state (plant/noise.py), in a fixed order per sample: tip, shaft, hand,
+actuator (coaxial) or total, hand, actuator (conventional needle: one base sensor, tip/shaft NaN).
 """
 
 from __future__ import annotations
@@ -15,16 +15,15 @@ import numpy as np
 
 from backend.config import DeviceConfig, TissueConfig
 from backend.plant import device
+from backend.plant.noise import standard_normal
 from backend._jit import njit
-
-NOISE_BLOCK = 8192  # normals drawn per rng call; the stream is the concatenation of such blocks
 
 # Sensor parameters (sp[...]): RMSE noise N, full scales N, encoder quantum m, flags.
 P_TIP_NOISE, P_SHAFT_NOISE, P_HAND_NOISE, P_ACT_NOISE, P_FS_TIP, P_FS_OTHER, P_Q, P_COAX, P_SURF, P_VEL_FC = range(10)
 N_SP = 10
-# Sensor state (ss[...]): next noise index, previous encoder position m, filtered velocity m/s.
-S_NOISE_I, S_ENC_PREV, S_VEL = 0, 1, 2
-N_SS = 3
+# Sensor state (ss[...]): previous encoder position m, filtered velocity m/s.
+S_ENC_PREV, S_VEL = 0, 1
+N_SS = 2
 # Measurements (meas[...]), what the Reading reports.
 M_TIP, M_SHAFT, M_TOTAL, M_HAND, M_ACT, M_POS, M_VEL, M_DEPTH = range(8)
 N_MEAS = 8
@@ -47,14 +46,8 @@ def pack_sensors(dev: DeviceConfig, tissue: TissueConfig) -> np.ndarray:
 
 
 def noise_per_sample(sp: np.ndarray) -> int:
-    """Standard normals one `measure` call consumes (4 coaxial, 3 conventional)."""
+    """Standard normals one `measure` call draws (4 coaxial, 3 conventional)."""
     return 4 if sp[P_COAX] > 0.5 else 3
-
-
-def noise_stream(rng: np.random.Generator, n: int) -> np.ndarray:
-    """At least `n` standard normals drawn NOISE_BLOCK at a time (the same stream however it is split)."""
-    blocks = max(1, -(-n // NOISE_BLOCK))
-    return np.concatenate([rng.standard_normal(NOISE_BLOCK) for _ in range(blocks)])
 
 
 @njit
@@ -69,27 +62,23 @@ def _clip(x, lim):
 
 
 @njit
-def measure(sp, ss, noise, carriage_pos_m, out, dt_s, meas):
+def measure(sp, ss, rng, carriage_pos_m, out, dt_s, meas):
     """Fill `meas` from the beam forces in `out` (plant/device.py) and the carriage position (m).
 
-    Consumes noise_per_sample(sp) normals from `noise` at ss[S_NOISE_I] (the caller keeps
-    enough ahead). dt_s = 0 (a reset) restarts the encoder velocity instead of updating it.
+    Draws noise_per_sample(sp) normals from the generator state `rng` (plant/noise.py).
+    dt_s = 0 (a reset) restarts the encoder velocity instead of updating it.
     """
-    i = int(ss[S_NOISE_I])
     fs_t, fs_o = sp[P_FS_TIP], sp[P_FS_OTHER]
     tip = out[device.O_TIP]
     if sp[P_COAX] > 0.5:
-        t = _clip(tip + sp[P_TIP_NOISE] * noise[i], fs_t)
-        s = _clip(out[device.O_SHAFT] + sp[P_SHAFT_NOISE] * noise[i + 1], fs_o)
+        t = _clip(tip + sp[P_TIP_NOISE] * standard_normal(rng), fs_t)
+        s = _clip(out[device.O_SHAFT] + sp[P_SHAFT_NOISE] * standard_normal(rng), fs_o)
         meas[M_TIP], meas[M_SHAFT], meas[M_TOTAL] = t, s, t + s
-        i += 2
     else:  # one base sensor (a shaft-class beam) measures the total force
         meas[M_TIP], meas[M_SHAFT] = math.nan, math.nan
-        meas[M_TOTAL] = _clip(tip + sp[P_SHAFT_NOISE] * noise[i], fs_o)
-        i += 1
-    meas[M_HAND] = _clip(out[device.O_HAND] + sp[P_HAND_NOISE] * noise[i], fs_o)
-    meas[M_ACT] = _clip(out[device.O_ACT] + sp[P_ACT_NOISE] * noise[i + 1], fs_o)
-    ss[S_NOISE_I] = i + 2
+        meas[M_TOTAL] = _clip(tip + sp[P_SHAFT_NOISE] * standard_normal(rng), fs_o)
+    meas[M_HAND] = _clip(out[device.O_HAND] + sp[P_HAND_NOISE] * standard_normal(rng), fs_o)
+    meas[M_ACT] = _clip(out[device.O_ACT] + sp[P_ACT_NOISE] * standard_normal(rng), fs_o)
     enc = quantise(carriage_pos_m, sp[P_Q])
     if dt_s > 0.0:
         raw_v = (enc - ss[S_ENC_PREV]) / dt_s

@@ -4,7 +4,7 @@ Glue only: the physics is in plant/device.py (bodies, sensor beams, integration)
 plant/tissue.py (force law), the instruments (calibration noise, full-scale saturation, the
 0.01 mm encoder and its 10 Hz low-passed velocity) in plant/sensors.py, all flat-array
 functions (numba-compiled when available) joined in plant/batch.py; the operator policy in
-plant/operator.py. This module keeps their arrays and the noise stream and fills the one
+plant/operator.py. This module keeps their arrays and the noise generator's state, and fills the one
 Reading. Deterministic for a given seed.
 """
 
@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from backend.config import Settings
-from backend.plant import batch, device, sensors, tissue
+from backend.plant import batch, device, noise, sensors, tissue
 from backend.plant.operator import make_operator
 from backend.plant.presets import with_first_membrane
 from backend.types import N_RD, RD_DEPTH, RD_HAND, RD_SEQ, RD_T, Command, Reading, rd_to_reading
@@ -45,13 +45,11 @@ class SimPlant:
         self.ss = np.zeros(sensors.N_SS)
         self.meas = np.zeros(sensors.N_MEAS)
         self.rd = np.zeros(N_RD)
-        self._k = sensors.noise_per_sample(self.sp)
         self.operator = make_operator(settings.operator)
         self.pressed = False  # True on the step a virtual operator pressed "membrane detected"
         self._reading = Reading()
-        self._rng = np.random.default_rng(settings.loop.seed)
-        self.noise = np.zeros(0)
-        self._noise_left = 0
+        self._seed = settings.loop.seed
+        self.rng = noise.seed_state(self._seed)  # the sensor-noise generator (plant/noise.py), uint64 (4,)
         self.reset(seed=settings.loop.seed)
 
     @property
@@ -61,9 +59,8 @@ class SimPlant:
 
     def reset(self, *, seed: int | None = None) -> Reading:
         if seed is not None:
-            self._rng = np.random.default_rng(seed)
-        self.noise = np.zeros(0)
-        self._noise_left = 0
+            self._seed = seed
+        self.rng[:] = noise.seed_state(self._seed)
         self.ss[:] = 0.0
         tissue.reset_state(self.tp, self.ts)
         self.ds[:] = device.new_state(self.settings.operator.start_pos_m)
@@ -71,8 +68,7 @@ class SimPlant:
         self.out[device.O_LAYER] = tissue.LAYER_AIR
         self.operator.reset()
         self.pressed = False
-        self.reserve(1)
-        sensors.measure(self.sp, self.ss, self.noise, self.ds[_X_C], self.out, 0.0, self.meas)
+        sensors.measure(self.sp, self.ss, self.rng, self.ds[_X_C], self.out, 0.0, self.meas)
         self.rd[:] = 0.0
         batch.fill_rd(self.meas, self.out, self.rd)
         return self.reading
@@ -103,33 +99,19 @@ class SimPlant:
         """Ground-truth tip position (m, carriage coordinates): encoder-free, for analysis."""
         return float(self.ds[device.X_T])
 
-    def reserve(self, samples: int) -> None:
-        """Make the noise stream hold `samples` samples' worth ahead of the read index, then claim them."""
-        need = self._k * samples
-        if self._noise_left < need:
-            rest = self.noise[int(self.ss[sensors.S_NOISE_I]):]
-            self.noise = np.concatenate((rest, sensors.noise_stream(self._rng, need - rest.shape[0])))
-            self.ss[sensors.S_NOISE_I] = 0.0
-            self._noise_left = self.noise.shape[0]
-        self._noise_left -= need
-
     def operator_step(self, dt_s: float) -> tuple[float, float]:
         """The operator's intended hand (position m, velocity m/s) for the next step, from what
         the hand feels now: the handle force, and (proprioception) where the hand is and how fast
-        it moves. Claims that step's noise. The kernel calls this, then batch.sim_step."""
+        it moves. The kernel calls this, then batch.sim_step."""
         ds = self.ds
         op = self.operator
         xi, vi = op.update(dt_s, self.rd.item(RD_HAND), ds.item(_X_H), ds.item(_V_H))
         self.pressed = getattr(op, "pressed", False)
-        if self._noise_left < self._k:
-            self.reserve(1)
-        else:
-            self._noise_left -= self._k
         return xi, vi
 
     def step(self, command: Command, dt_s: float) -> Reading:
         xi, vi = self.operator_step(dt_s)
-        batch.sim_step(self.dp, self.ds, self.tp, self.ts, self.out, self.sp, self.ss, self.noise, self.meas,
+        batch.sim_step(self.dp, self.ds, self.tp, self.ts, self.out, self.sp, self.ss, self.rng, self.meas,
                        self.rd, command.force_n, xi, vi, dt_s)
         return self.reading
 
@@ -142,9 +124,8 @@ class SimPlant:
         """
         path_pos, path_vel = batch.operator_path(self.operator, n, dt_s)
         fa = force_cmd_n if force_cmd_n - force_cmd_n == 0.0 else 0.0
-        self.reserve(n)
         meas_trace, out_trace = np.empty((n, sensors.N_MEAS)), np.empty((n, device.N_OUT))
-        batch.run_steps(self.dp, self.ds, self.tp, self.ts, self.out, self.sp, self.ss, self.noise, self.meas,
+        batch.run_steps(self.dp, self.ds, self.tp, self.ts, self.out, self.sp, self.ss, self.rng, self.meas,
                         fa, path_pos, path_vel, dt_s, meas_trace, out_trace)
         self.rd[RD_SEQ] += n
         self.rd[RD_T] += n * dt_s

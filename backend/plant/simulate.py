@@ -46,19 +46,30 @@ def default_seconds(settings: Settings) -> float:
     return (op.target_pos_m - op.start_pos_m) / op.speed_mps + SETTLE_S
 
 
-def run_trial(settings: Settings, seconds: float, done_hold_s: float | None = None) -> Trial:
+def trial_rings(samples: int) -> tuple:
+    """(samples ring, events ring) for offline trials of up to `samples` steps; reusable (run_trial(rings=...))."""
+    from backend.runtime.ring import Ring
+
+    return Ring.in_memory(SAMPLE_DTYPE, max(samples, 1)), Ring.in_memory(EVENT_DTYPE, _EVENTS)
+
+
+def run_trial(settings: Settings, seconds: float, done_hold_s: float | None = None, rings: tuple | None = None) -> Trial:
     """Run the kernel offline for `seconds` of loop time (deterministic for settings.loop.seed).
 
     One compiled call for the whole trial when the operator allows it (Kernel.run); with
-    `done_hold_s` a virtual operator's trial ends that long (s) after it is done."""
+    `done_hold_s` a virtual operator's trial ends that long (s) after it is done. `rings`
+    (from `trial_rings`, large enough) are reused instead of allocating: the Trial's arrays
+    are then views into them, valid until the rings' next use."""
     from backend.plant import make_plant
     from backend.runtime.kernel import Kernel
-    from backend.runtime.ring import Ring
 
     n = int(round(seconds / settings.loop.dt_s))
-    cap = max(n, 1)
-    samples = Ring(memoryview(bytearray(Ring.nbytes(SAMPLE_DTYPE, cap))), 0, SAMPLE_DTYPE, cap)
-    events = Ring(memoryview(bytearray(Ring.nbytes(EVENT_DTYPE, _EVENTS))), 0, EVENT_DTYPE, _EVENTS)
+    if rings is None:
+        rings = trial_rings(n)
+    samples, events = rings
+    if samples.capacity < n:
+        raise ValueError(f"run_trial: rings hold {samples.capacity} samples, the trial needs {n}")
+    samples.head_array[0] = events.head_array[0] = 0
     kernel = Kernel(settings, make_plant("sim", settings), samples, events)
     n = kernel.run(n, done_hold_s)
     evs, _, lost = events.read(0)

@@ -48,8 +48,13 @@ FW = 3  # fibre table: position, stiffness, rupture force
 F_POS, F_K, F_RUP = 0, 1, 2
 
 # State (ts[...]).
-S_FRONT, S_TENT, S_CUT, S_GAP_END, S_EXIT_T, S_NPUNCT, S_NFIB = 0, 1, 2, 3, 4, 5, 6
-S_ELEM = 8  # then per layer: bulk friction (N), grip friction (N); then per fibre: state
+S_FRONT, S_TENT, S_CUT, S_GAP_END, S_EXIT_T, S_NPUNCT, S_NFIB, S_DECAY_DT = 0, 1, 2, 3, 4, 5, 6, 7
+S_ELEM = 8  # then per layer: bulk friction (N), grip friction (N); then per fibre: state;
+# then the friction step's working values (see `_work`): per element its relaxation factor
+# exp(-dt/tau) for dt = ts[S_DECAY_DT] (0: not computed yet), then the factor for tau = 1 s
+# (an element not in contact), then per element this step's sliding force before the
+# Stribeck factor (N), sticking stiffness (N/m) and relaxed force (N).
+W_DECAY, W_FC, W_KG, W_F0 = 0, 1, 2, 3  # work columns
 
 
 def pack_tissue(cfg: TissueConfig, tip_to_shaft_m: float) -> np.ndarray:
@@ -88,9 +93,18 @@ def pack_tissue(cfg: TissueConfig, tip_to_shaft_m: float) -> np.ndarray:
 
 
 def new_state(tp: np.ndarray) -> np.ndarray:
-    ts = np.zeros(S_ELEM + 2 * int(tp[T_NL]) + int(tp[T_NF]))
+    ne = 2 * int(tp[T_NL])
+    ts = np.zeros(S_ELEM + ne + int(tp[T_NF]) + 4 * ne + 1)
     reset_state(tp, ts)
     return ts
+
+
+@njit
+def _work(tp, col):
+    """Index in ts of the friction step's working column `col` (W_*) for element 0."""
+    ne = 2 * int(tp[T_NL])
+    base = S_ELEM + ne + int(tp[T_NF])
+    return base + 1 + col * ne if col > 0 else base
 
 
 @njit
@@ -152,10 +166,21 @@ def tip_force(tp, ts, depth_m, vel_mps):
 
 
 @njit
+def _tanh(x):
+    """tanh(x) within a few ulp. From |x| = 0.5 on from one exp (no cancellation there): libm's
+    tanh, via expm1, cost a tenth of the whole plant step while the needle cuts."""
+    a = abs(x)
+    if a < 0.5:
+        return math.tanh(x)
+    e = math.exp(-2.0 * a)
+    return math.copysign((1.0 - e) / (1.0 + e), x)
+
+
+@njit
 def _cutting(tp, j, vel_mps):
     """Layer j's cutting force `(f_c + s*v)*tanh(v/v_slip)` (N) and its derivative in v (N s/m)."""
     vs = tp[T_VSLIP]
-    th = math.tanh(vel_mps / vs)
+    th = _tanh(vel_mps / vs)
     s = _lay(tp, j, L_S)
     base = _lay(tp, j, L_FCUT) + s * vel_mps
     return base * th, s * th + base * (1.0 - th * th) / vs
@@ -171,22 +196,39 @@ def _exit_factor(tp, ts):
 
 
 @njit
-def _element(tp, ts, e, depth_m, shaft_m, exit_f, strib):
-    """(sliding limit N, sticking stiffness N/m, relaxation time s) of friction element e."""
+def _element(tp, ts, e, depth_m, shaft_m, exit_f):
+    """(sliding limit before the Stribeck factor N, sticking stiffness N/m, in contact) of friction element e."""
     j = e // 2
-    if j >= int(ts[S_FRONT]):
-        return 0.0, 0.0, 1.0
     start = _lay(tp, j, L_START)
     if e % 2 == 0:
         contact = min(shaft_m, _lay(tp, j, L_END)) - start
         if contact <= 0.0:
-            return 0.0, 0.0, 1.0
+            return 0.0, 0.0, False
         fc = _lay(tp, j, L_FRIC) * contact * exit_f
-        return fc * strib, fc / tp[T_ZPRE], _lay(tp, j, L_RELAX)
+        return fc, fc / tp[T_ZPRE], True
     grip = _lay(tp, j, L_GRIP)
     if grip <= 0.0 or depth_m <= start:
-        return 0.0, 0.0, 1.0
-    return grip * strib, grip / tp[T_ZGRIP], _lay(tp, j, L_GRIP_RELAX)
+        return 0.0, 0.0, False
+    return grip, grip / tp[T_ZGRIP], True
+
+
+@njit
+def _decays(tp, ts, dt_s):
+    """Fill the relaxation factors exp(-dt/tau) of every element for this dt (once per dt, not per step)."""
+    nl = int(tp[T_NL])
+    w = _work(tp, W_DECAY)
+    for j in range(nl):
+        ts[w + 2 * j] = math.exp(-dt_s / _lay(tp, j, L_RELAX))
+        ts[w + 2 * j + 1] = math.exp(-dt_s / _lay(tp, j, L_GRIP_RELAX))
+    ts[w + 2 * nl] = math.exp(-dt_s / 1.0)
+    ts[S_DECAY_DT] = dt_s
+
+
+@njit
+def _stribeck(tp, v_mps):
+    """Karnopp/Stribeck factor on the sliding force at shaft velocity v (1 when sliding fast, r_s at rest)."""
+    ex = 1.0 if v_mps == 0.0 else math.exp(-abs(v_mps) / tp[T_VSTRIB])
+    return 1.0 + (tp[T_STATIC] - 1.0) * ex
 
 
 @njit
@@ -211,21 +253,30 @@ def friction_step(tp, ts, depth_m, momentum, inertia, dt_s):
     `inertia` carry its mass, sensor spring and damping (plant/device.py). Sticking
     elements are implicit in v' (their stiffness appears as dt^2*k on the left-hand side);
     elements whose trial force exceeds the slip limit slide at the limit (Karnopp).
+    Only the layers whose front has ruptured hold friction; the others' elements are zero.
     """
     nl = int(tp[T_NL])
+    if ts[S_DECAY_DT] != dt_s:
+        _decays(tp, ts, dt_s)
     shaft_m = depth_m - tp[T_TIP_TO_SHAFT]
     exit_f = _exit_factor(tp, ts)
     f_fib = fibre_force(tp, ts, depth_m)
-    ne = 2 * nl
+    ne = 2 * min(int(ts[S_FRONT]), nl)
+    wd, wfc, wkg, wf0 = _work(tp, W_DECAY), _work(tp, W_FC), _work(tp, W_KG), _work(tp, W_F0)
+    idle = ts[wd + 2 * nl]
+    for e in range(ne):  # this step's limits, stiffnesses and relaxed forces, the same in every pass
+        fc, kg, on = _element(tp, ts, e, depth_m, shaft_m, exit_f)
+        ts[wfc + e] = fc
+        ts[wkg + e] = kg
+        ts[wf0 + e] = ts[S_ELEM + e] * (ts[wd + e] if on else idle)
     # Pass 1: every element sticks.
     v_guess = 0.0
     for it in range(3):
-        strib = 1.0 + (tp[T_STATIC] - 1.0) * math.exp(-abs(v_guess) / tp[T_VSTRIB])
+        strib = _stribeck(tp, v_guess)
         rhs = momentum - dt_s * f_fib
         lhs = inertia
         for e in range(ne):
-            lim, kg, tau = _element(tp, ts, e, depth_m, shaft_m, exit_f, strib)
-            f0 = ts[S_ELEM + e] * math.exp(-dt_s / tau)
+            lim, kg, f0 = ts[wfc + e] * strib, ts[wkg + e], ts[wf0 + e]
             if it > 0 and abs(f0 + kg * dt_s * v_guess) > lim:
                 rhs -= dt_s * math.copysign(lim, f0 + kg * dt_s * v_guess)  # slipping at the limit
             else:
@@ -235,11 +286,11 @@ def friction_step(tp, ts, depth_m, momentum, inertia, dt_s):
         if it > 0 and abs(v_new - v_guess) <= 1e-12:
             break
         v_guess = v_new
-    strib = 1.0 + (tp[T_STATIC] - 1.0) * math.exp(-abs(v_new) / tp[T_VSTRIB])
+    strib = _stribeck(tp, v_new)
     total = f_fib
     for e in range(ne):
-        lim, kg, tau = _element(tp, ts, e, depth_m, shaft_m, exit_f, strib)
-        f = ts[S_ELEM + e] * math.exp(-dt_s / tau) + kg * dt_s * v_new
+        lim = ts[wfc + e] * strib
+        f = ts[wf0 + e] + ts[wkg + e] * dt_s * v_new
         if f > lim:
             f = lim
         elif f < -lim:

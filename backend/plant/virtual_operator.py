@@ -42,7 +42,10 @@ puncture: self-caused changes are neither membrane nor puncture.
 Motion: moves of lognormal length at a per-move speed, separated by lognormal pauses; the
 intended speed falls with the felt force as `v / (1 + f / effort_n)` (a person pushes less
 fast against more resistance). After a perceived puncture, `reaction` later, the hand holds
-where it is for `hold_s`, then withdraws `withdraw_m` and holds. A person who felt the
+where it is for `hold_s`, then withdraws `withdraw_m` and holds. Reaching the target (the
+depth stop, trials/study.py PAST_MEMBRANE_M beyond the membrane) ends the insertion the same
+way, felt puncture or not: without it a person who missed the puncture stood at the stop until
+the trial's time ran out (73 % of all simulated time in a 99-trial sample). A person who felt the
 puncture without having pressed presses then (an overshoot) if its per-trial draw says so
 (`late_press_prob`).
 
@@ -64,10 +67,14 @@ from backend._jit import njit
 from backend.config import ConfigError
 
 # -- parameters p[...] -------------------------------------------------------------------
+# p[VP_KIND] is the policy kind shared with the path policies (plant/operator.py OK_*), so one
+# compiled operator_step serves both.
+VP_KIND = 0
+KIND_VIRTUAL = 5.0
 (VP_SPEED, VP_EFFORT, VP_WEBER, VP_ABS, VP_STRATEGY, VP_URGENCY, VP_PERC, VP_ADAPT, VP_ENV, VP_CONTACT,
- VP_ARM, VP_SETTLE, VP_HOLD, VP_WITHDRAW, VP_RETRACT, VP_START, VP_TARGET, VP_LATE_PRESS, VP_GROWTH) = range(19)
+ VP_ARM, VP_SETTLE, VP_HOLD, VP_WITHDRAW, VP_RETRACT, VP_START, VP_TARGET, VP_LATE_PRESS, VP_GROWTH) = range(1, 20)
 VO_DRAWS = 16  # per kind of draw; used cyclically if a trial needs more
-VP_RT0 = 19  # reaction times (s)
+VP_RT0 = 20  # reaction times (s)
 VP_MOVE0 = VP_RT0 + VO_DRAWS  # move lengths (s)
 VP_PAUSE0 = VP_MOVE0 + VO_DRAWS  # pause lengths (s)
 VP_SPF0 = VP_PAUSE0 + VO_DRAWS  # per-move speed factors (-)
@@ -76,8 +83,8 @@ N_VO_P = VP_SPF0 + VO_DRAWS
 # -- state s[...] ------------------------------------------------------------------------
 (VS_POS, VS_VEL, VS_MODE, VS_F, VS_REF, VS_ENV, VS_T_MODE, VS_T_ARMED, VS_SEG, VS_T_SEG, VS_PAUSED,
  VS_T_SETTLE, VS_PRESS_IN, VS_STOP_IN, VS_PRESSED, VS_RT_I, VS_HOLD_POS, VS_PRESS_T, VS_T, VS_TREND,
- VS_F0) = range(21)
-N_VO_S = 21
+ VS_F0, VS_ENV_DT, VS_ENV_DECAY) = range(23)  # the last two: exp(-dt/envelope_s) for dt = s[VS_ENV_DT]
+N_VO_S = 23
 
 # Modes (s[VS_MODE]).
 VM_APPROACH = 0  # in air: waiting for the tissue's resistance
@@ -173,6 +180,7 @@ def pack_virtual_operator(cfg: VirtualOperatorConfig, start_pos_m: float, target
     cfg.validate()
     rng = np.random.default_rng([int(seed), 0x70])
     p = np.zeros(N_VO_P)
+    p[VP_KIND] = KIND_VIRTUAL
     p[VP_SPEED] = cfg.speed_mps
     p[VP_EFFORT] = cfg.effort_n
     p[VP_WEBER] = cfg.weber_fraction
@@ -255,7 +263,10 @@ def virtual_operator_step(p, s, felt_force_n, hand_pos_m, hand_vel_mps, dt_s):
         s[VS_REF] += (s[VS_TREND] + e / tau) * dt_s
         s[VS_TREND] += e / (tau * tau) * dt_s
     ref = s[VS_REF]
-    env = s[VS_ENV] * math.exp(-dt_s / p[VP_ENV])
+    if s[VS_ENV_DT] != dt_s:  # once per dt, not per step
+        s[VS_ENV_DECAY] = math.exp(-dt_s / p[VP_ENV])
+        s[VS_ENV_DT] = dt_s
+    env = s[VS_ENV] * s[VS_ENV_DECAY]
     s[VS_ENV] = f if (f > env or paused) else env
     pressed = 0
 
@@ -331,8 +342,14 @@ def virtual_operator_step(p, s, felt_force_n, hand_pos_m, hand_vel_mps, dt_s):
         # The target is where the *hand* should arrive (it lags the intention by force / hand stiffness).
         at = hand_pos_m if hand_pos_m == hand_pos_m else pos
         if at >= p[VP_TARGET] or pos >= p[VP_TARGET] + 0.05:
-            pos = s[VS_POS]
+            # The depth stop: this insertion is over, felt puncture or not. The person stops
+            # there and, as after a felt puncture, holds, withdraws and is done (a press already
+            # counting down still comes).
             vel = 0.0
+            mode = VM_HOLD
+            s[VS_T_MODE] = 0.0
+            s[VS_HOLD_POS] = hand_pos_m if hand_pos_m == hand_pos_m else s[VS_POS]
+            pos = s[VS_HOLD_POS]
         s[VS_POS] = pos
     elif mode == VM_HOLD:
         if s[VS_T_MODE] >= p[VP_HOLD]:

@@ -1,11 +1,11 @@
 """The step kernel as compiled code: reading -> safety -> controller -> detectors -> estimator -> rings.
 
 One implementation serves the live loop (runtime/kernel.py calls `sim_pipeline_step` or
-`pipeline_step` once per sample), `simulate`, `evaluate` and studies (`run_path` and
-`run_virtual` advance a whole trial in one compiled call, `run_batch` many trials). Every
-component is a flat-array numba function owned by its module (control/safety.py,
+`pipeline_step` once per sample), `simulate`, `evaluate` and studies (`run_operator`
+advances a whole trial with its simulated operator in one compiled call). Every component
+is a flat-array numba function owned by its module (control/safety.py,
 control/admittance.py, estimation/detectors.py, estimation/friction.py, plant/batch.py,
-plant/virtual_operator.py); this module only joins them and writes the rows.
+plant/operator.py and plant/virtual_operator.py); this module only joins them and writes the rows.
 
 Arrays: `rd` the reading (backend.types RD_*, shape (N_RD,)); `kc` the kernel counters
 (KC_*, shape (N_KC,)); `rows`/`head` a SAMPLE_DTYPE ring and its int64 row counter (shape
@@ -24,7 +24,8 @@ from backend.estimation.detectors import DS_CHANGED, DS_CONFIDENCE, DS_PHASE, de
 from backend.estimation.friction import ES_DIST, ES_PARAM, ES_TIP, estimator_step
 from backend.plant.batch import sim_step
 from backend.plant.device import V_H, X_H
-from backend.plant.virtual_operator import VM_DONE, VS_MODE, VS_POS, VS_VEL, virtual_operator_step
+from backend.plant.operator import operator_step
+from backend.plant.virtual_operator import KIND_VIRTUAL, VM_DONE, VS_MODE, VS_POS, VS_VEL
 from backend.types import (
     ALARM_PRIORITY, RD_ACT, RD_DEPTH, RD_HAND, RD_POS, RD_SHAFT, RD_T, RD_TIP, RD_TOTAL, RD_TRUE_FRICTION,
     RD_TRUE_LAYER, RD_TRUE_MEMBRANE, RD_TRUE_PUNCTURES, RD_TRUE_TIP, RD_VEL, AlarmCode, EventKind, SafetyState,
@@ -148,46 +149,34 @@ def press(ev, evhead, kc, rd, cmd_id):
 
 
 @njit(inline=True)
-def sim_pipeline_step(dp, ds, tp, ts, out, sp, ss, noise, meas, rd, path_pos_m, path_vel_mps,
+def sim_pipeline_step(dp, ds, tp, ts, out, sp, ss, rng, meas, rd, path_pos_m, path_vel_mps,
                       sfp, sfs, cp, cs, dtp, dts, ep, es, kc, rows, head, ev, evhead, lag_s, dt_s):
     """One full step on the simulated plant: batch.sim_step at the last command, then pipeline_step."""
-    sim_step(dp, ds, tp, ts, out, sp, ss, noise, meas, rd, kc[KC_CMD], path_pos_m, path_vel_mps, dt_s)
+    sim_step(dp, ds, tp, ts, out, sp, ss, rng, meas, rd, kc[KC_CMD], path_pos_m, path_vel_mps, dt_s)
     pipeline_step(rd, sfp, sfs, cp, cs, dtp, dts, ep, es, kc, rows, head, ev, evhead, lag_s, dt_s)
 
 
 @njit
-def run_path(dp, ds, tp, ts, out, sp, ss, noise, meas, rd, path_pos_m, path_vel_mps,
-             sfp, sfs, cp, cs, dtp, dts, ep, es, kc, rows, head, ev, evhead, dt_s):
-    """len(path_pos_m) steps along a precomputed hand path (an operator that ignores what it feels).
-
-    The noise stream must already hold the samples (SimPlant.reserve). Identical, sample by
-    sample, to the same number of sim_pipeline_step calls at lag 0.
-    """
-    for i in range(path_pos_m.shape[0]):
-        sim_pipeline_step(dp, ds, tp, ts, out, sp, ss, noise, meas, rd, path_pos_m[i], path_vel_mps[i],
-                          sfp, sfs, cp, cs, dtp, dts, ep, es, kc, rows, head, ev, evhead, 0.0, dt_s)
-
-
-@njit
-def run_virtual(dp, ds, tp, ts, out, sp, ss, noise, meas, rd, vp, vs, n,
-                sfp, sfs, cp, cs, dtp, dts, ep, es, kc, rows, head, ev, evhead, dt_s, done_hold_s):
-    """Up to n steps with a virtual operator (plant/virtual_operator.py) that reacts to the felt hand force.
+def run_operator(dp, ds, tp, ts, out, sp, ss, rng, meas, rd, op_p, op_s, n,
+                 sfp, sfs, cp, cs, dtp, dts, ep, es, kc, rows, head, ev, evhead, dt_s, done_hold_s):
+    """Up to n steps with a simulated operator policy (plant/operator.py `operator_step`: a path
+    policy, or the virtual participant that reacts to the felt hand force and presses).
 
     As SimPlant.operator_step + Kernel.step would do it: the operator decides from the last
     reading, the plant steps, the pipeline runs, then the operator's press is published.
-    With done_hold_s >= 0 the run ends once the operator has been done (withdrawn and
-    holding) for that long (s): nothing the trial is scored on happens after. Returns the
-    number of steps run.
+    With done_hold_s >= 0
+    the run ends once a virtual operator has been done (withdrawn and holding) for that long
+    (s): nothing the trial is scored on happens after. Returns the number of steps run.
     """
     held = -1
-    hold_steps = int(done_hold_s / dt_s + 0.5) if done_hold_s >= 0.0 else -1
+    hold_steps = int(done_hold_s / dt_s + 0.5) if done_hold_s >= 0.0 and op_p[0] == KIND_VIRTUAL else -1
     for i in range(n):
-        pressed = virtual_operator_step(vp, vs, rd[RD_HAND], ds[X_H], ds[V_H], dt_s)
-        sim_pipeline_step(dp, ds, tp, ts, out, sp, ss, noise, meas, rd, vs[VS_POS], vs[VS_VEL],
+        pressed = operator_step(op_p, op_s, rd[RD_HAND], ds[X_H], ds[V_H], dt_s)
+        sim_pipeline_step(dp, ds, tp, ts, out, sp, ss, rng, meas, rd, op_s[VS_POS], op_s[VS_VEL],
                           sfp, sfs, cp, cs, dtp, dts, ep, es, kc, rows, head, ev, evhead, 0.0, dt_s)
         if pressed != 0:
             press(ev, evhead, kc, rd, 0)
-        if hold_steps >= 0 and vs[VS_MODE] == VM_DONE:
+        if hold_steps >= 0 and op_s[VS_MODE] == VM_DONE:
             held += 1
             if held >= hold_steps:
                 return i + 1

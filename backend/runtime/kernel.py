@@ -21,7 +21,7 @@ from backend.control.stability import StabilityError, make_guard, max_stable_alp
 from backend.estimation.detectors import InsertionDetector
 from backend.estimation.friction import EstimatorConfig, FrictionEstimator
 from backend.plant.base import Plant
-from backend.plant.batch import FEEDBACK_FREE_POLICIES, operator_path
+from backend.plant.operator import PathOperator
 from backend.plant.virtual_operator import VirtualOperator
 from backend.runtime import compiled
 from backend.runtime.compiled import KC_CMD, KC_EVSEQ, KC_N, KC_PHASE, KC_PRESSES
@@ -30,6 +30,8 @@ from backend.types import (
     ALARM_PRIORITY, N_RD, RD_DEPTH, RD_POS, RD_T, AlarmCode, Command, EventKind, FeedbackMode, Reading,
     RejectReason, SafetyState, reading_to_rd,
 )
+
+COMPILED_POLICIES = (PathOperator, VirtualOperator)  # operators Kernel.run advances in compiled code
 
 # Command kinds sent through the loop's queue as (kind, cmd_id, value_a, value_b).
 CMD_PRESS = "press"
@@ -109,7 +111,7 @@ class Kernel:
             p = self.plant
             xi, vi = p.operator_step(dt)
             compiled.sim_pipeline_step(
-                p.dp, p.ds, p.tp, p.ts, p.out, p.sp, p.ss, p.noise, p.meas, p.rd, xi, vi,
+                p.dp, p.ds, p.tp, p.ts, p.out, p.sp, p.ss, p.rng, p.meas, p.rd, xi, vi,
                 s.p, s.s, c.p, c.s, d.p, d.s, e.p, e.s, self.kc,
                 samples.rows, samples.head_array, events.rows, events.head_array, lag_s, dt)
             if p.pressed:  # a virtual operator pressed "membrane detected"
@@ -123,34 +125,26 @@ class Kernel:
                 samples.rows, samples.head_array, events.rows, events.head_array, lag_s, dt)
 
     def run(self, n: int, done_hold_s: float | None = None) -> int:
-        """n steps offline (lag 0), in one compiled call when the simulated operator allows it:
-        a path that ignores what it feels (plant/batch.operator_path) or a virtual operator
-        (plant/virtual_operator.py). Other operators (and other plants) step one by one.
-        Identical results to n calls of `step()`. With `done_hold_s` (s), a virtual operator's
-        run ends early once it has been done (withdrawn, holding) that long. Returns the steps run."""
+        """n steps offline (lag 0), in one compiled call when the simulated operator is a compiled
+        policy (plant/operator.py: every policy but `manual`); other operators and other plants
+        step one by one. Identical results to n calls of `step()`. With `done_hold_s` (s), a
+        virtual operator's run ends early once it has been done (withdrawn, holding) that long.
+        Returns the steps run."""
         p = self.plant
         op = getattr(p, "operator", None)
-        s, c, d, e = self.safety, self.ctrl, self.detector, self.estimator
-        samples, events, dt = self.samples, self.events, self.dt_s
-        if self._sim and isinstance(op, VirtualOperator):
-            p.reserve(n)
-            ran = compiled.run_virtual(p.dp, p.ds, p.tp, p.ts, p.out, p.sp, p.ss, p.noise, p.meas, p.rd, op.p, op.s,
-                                       n, s.p, s.s, c.p, c.s, d.p, d.s, e.p, e.s, self.kc,
-                                       samples.rows, samples.head_array, events.rows, events.head_array, dt,
-                                       -1.0 if done_hold_s is None else float(done_hold_s))
-            op.pressed = p.pressed = False
-            return ran
-        elif self._sim and p.settings.operator.policy in FEEDBACK_FREE_POLICIES:
-            path_pos, path_vel = operator_path(op, n, dt)
-            p.reserve(n)
-            compiled.run_path(p.dp, p.ds, p.tp, p.ts, p.out, p.sp, p.ss, p.noise, p.meas, p.rd, path_pos, path_vel,
-                              s.p, s.s, c.p, c.s, d.p, d.s, e.p, e.s, self.kc,
-                              samples.rows, samples.head_array, events.rows, events.head_array, dt)
-        else:
+        if not (self._sim and isinstance(op, COMPILED_POLICIES)):
             step = self.step
             for _ in range(n):
                 step()
-        return n
+            return n
+        s, c, d, e = self.safety, self.ctrl, self.detector, self.estimator
+        samples, events, dt = self.samples, self.events, self.dt_s
+        ran = compiled.run_operator(p.dp, p.ds, p.tp, p.ts, p.out, p.sp, p.ss, p.rng, p.meas, p.rd, op.p, op.s,
+                                    n, s.p, s.s, c.p, c.s, d.p, d.s, e.p, e.s, self.kc,
+                                    samples.rows, samples.head_array, events.rows, events.head_array, dt,
+                                    -1.0 if done_hold_s is None else float(done_hold_s))
+        op.pressed = p.pressed = False
+        return ran
 
     def apply(self, kind: str, cmd_id: int, value_a: float = 0.0, value_b: float = 0.0, *more: float) -> None:
         """Apply one command between samples; every command answers with an event carrying cmd_id."""

@@ -58,6 +58,19 @@ class Ring:
     def nbytes(dtype: np.dtype, capacity: int) -> int:
         return _HEADER_BYTES + dtype.itemsize * capacity
 
+    @classmethod
+    def in_memory(cls, dtype: np.dtype, capacity: int) -> "Ring":
+        """A process-local ring (offline runs) whose rows start unwritten (not zeroed), head 0.
+
+        Why not bytearray: it zero-fills, and a fresh 30 MB zeroed buffer cost 10-13 ms here
+        (longer than simulating the 30 s trial that fills it); np.empty lets the allocator hand
+        back memory a previous trial freed.
+        """
+        buf = np.empty(cls.nbytes(dtype, capacity), dtype=np.uint8)
+        ring = cls(memoryview(buf), 0, dtype, capacity)
+        ring.head_array[0] = 0
+        return ring
+
     @property
     def head(self) -> int:
         """Number of rows ever written (the next row's index)."""

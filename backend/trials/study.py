@@ -85,9 +85,10 @@ def trial_settings(base: Settings, sched: ScheduledTrial, person: VirtualOperato
     return s, seconds
 
 
-def run_job(job: TrialJob) -> dict:
-    """Simulate and score one trial; returns the score dict plus the presses (t, depth, pos)."""
-    from backend.plant.simulate import run_trial
+def run_job(job: TrialJob, rings: tuple | None = None) -> dict:
+    """Simulate and score one trial; returns the score dict plus the presses (t, depth, pos).
+    `rings` (simulate.trial_rings) are reused if given and large enough."""
+    from backend.plant.simulate import run_trial, trial_rings
     from backend.trials.protocol import Condition
     from backend.trials.scoring import SOURCE_TRUTH, score_trial
     from backend.types import EventKind
@@ -95,7 +96,10 @@ def run_job(job: TrialJob) -> dict:
     cond = Condition(**dict(job.condition))
     sched = ScheduledTrial(job.trial_index, False, cond)
     settings, seconds = trial_settings(job.settings, sched, job.person, job.virtual_seed)
-    trial = run_trial(settings, seconds, DONE_HOLD_S)
+    n = int(round(seconds / settings.loop.dt_s))
+    if rings is None or rings[0].capacity < n:
+        rings = trial_rings(n)
+    trial = run_trial(settings, seconds, DONE_HOLD_S, rings)
     ev = trial.events
     mine = ev[(ev["kind"] == int(EventKind.PRESS)) & (ev["cmd_id"] == 0)]  # the virtual operator's presses
     presses = [(float(r["t_s"]), float(r["tip_depth_m"]), float(r["pos_m"]), int(r["seq"])) for r in mine]
@@ -103,6 +107,21 @@ def run_job(job: TrialJob) -> dict:
     return {"participant": job.participant, "trial_index": job.trial_index, "presses": presses,
             "score": score, "t_end_s": float(trial.samples["t_s"][-1]), "seconds": seconds,
             "first_seq": int(trial.samples["seq"][0]), "last_seq": int(trial.samples["seq"][-1])}
+
+
+def run_chunk(jobs: list[TrialJob]) -> list[dict]:
+    """Several jobs one after another, on one pair of rings sized for the longest.
+
+    Why: a fresh ring for every trial is fresh memory, and on this VM a page fault costs
+    ~10 us per 4 KB, i.e. a 50 s trial's 46 MB of rows cost more to fault in than to simulate.
+    """
+    from backend.plant.simulate import trial_rings
+
+    if not jobs:
+        return []
+    # Every trial is at most MAX_TRIAL_S long; only the rows a trial writes are ever touched.
+    rings = trial_rings(int(round(MAX_TRIAL_S / min(j.settings.loop.dt_s for j in jobs))))
+    return [run_job(j, rings) for j in jobs]
 
 
 def make_jobs(protocol: Protocol, participants: int, seed: int, base: Settings,
@@ -142,14 +161,25 @@ class Progress:
         self.stream.flush()
 
 
-def run_jobs(jobs: list[TrialJob], executor: Executor, progress: Progress | None = None) -> list[dict]:
-    """Every job on `executor`, results in job order."""
-    futures = {executor.submit(run_job, j): k for k, j in enumerate(jobs)}
+def chunk_size(jobs: int, workers: int) -> int:
+    """Trials per task: about four tasks per worker (each task's rings are fresh memory, see
+    run_chunk; fewer, longer tasks leave a worker idle at the end)."""
+    return max(1, math.ceil(jobs / (4 * max(1, workers))))
+
+
+def run_jobs(jobs: list[TrialJob], executor: Executor, progress: Progress | None = None,
+             chunk: int | None = None) -> list[dict]:
+    """Every job on `executor`, `chunk` trials per task (run_chunk; default chunk_size for 2
+    workers), results in job order."""
+    step = chunk_size(len(jobs), 2) if chunk is None else max(1, int(chunk))
+    futures = {executor.submit(run_chunk, jobs[k:k + step]): k for k in range(0, len(jobs), step)}
     out: list = [None] * len(jobs)
     for fut in as_completed(futures):
-        out[futures[fut]] = fut.result()
+        res = fut.result()
+        first = futures[fut]
+        out[first:first + len(res)] = res
         if progress is not None:
-            progress.step()
+            progress.step(len(res))
     return out
 
 
@@ -172,14 +202,14 @@ def assemble(sessions: list, results: list[dict]) -> None:
 
 def simulate_study(protocol: Protocol, participants: int, seed: int, executor: Executor, *,
                    base: Settings | None = None, population: VirtualOperatorConfig | None = None,
-                   progress: bool = True) -> list:
-    """Run the whole simulated study; returns the completed Sessions."""
+                   progress: bool = True, workers: int = 2) -> list:
+    """Run the whole simulated study on `executor` (with `workers` processes); returns the completed Sessions."""
     base = base or Settings.build(env={}, preset="brain-phantom")
     population = population or VirtualOperatorConfig()
     sessions, jobs = make_jobs(protocol, participants, seed, base, population)
     bar = Progress(len(jobs), f"study: {participants} participant(s) x {protocol.trials_per_participant} trials") \
         if progress else None
-    assemble(sessions, run_jobs(jobs, executor, bar))
+    assemble(sessions, run_jobs(jobs, executor, bar, chunk_size(len(jobs), workers)))
     return sessions
 
 
@@ -303,7 +333,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         raise ConfigError("seed: must be >= 0")
     out = Path(args.out)
     with _executor(args.workers) as ex:
-        sessions = simulate_study(protocol, args.participants, args.seed, ex)
+        sessions = simulate_study(protocol, args.participants, args.seed, ex, workers=args.workers)
     doc = write_study(sessions, out, {"protocol": protocol.name, "participants": args.participants, "seed": args.seed,
                                       "population": dataclasses.asdict(VirtualOperatorConfig())})
     sr = doc["success_rate_median"]

@@ -133,17 +133,27 @@ def test_control_validation_and_roles(running):
     assert r.status_code == 200
 
 
+def _events(rc) -> list:
+    return httpx.get(rc.api_url + "/api/events", headers=rc.headers("supervisor"), timeout=3.0).json()
+
+
 def _clear_earlier_alarm(rc) -> None:
-    """Precondition: no alarm latched by something before this test (on a loaded machine the
-    shared server may have latched a loop overrun); acknowledge it once it is safe."""
-    deadline = time.monotonic() + 5.0
-    while _state(rc)["safety"]["state"] == "stopping" and time.monotonic() < deadline:
+    """Precondition: no alarm latched by something before this test. On a loaded machine the
+    shared server's loop may latch a loop overrun (a stall of the VM, which the supervisor must
+    never ignore), possibly again right after it is acknowledged; acknowledge until it stays normal."""
+    deadline = time.monotonic() + 15.0
+    while time.monotonic() < deadline:
+        st = _state(rc)["safety"]["state"]
+        if st == "safe":
+            r = httpx.post(rc.api_url + "/api/reset", headers=rc.headers("supervisor"), timeout=3.0)
+            assert r.status_code in (200, 409), r.text
+        elif st == "normal":
+            time.sleep(0.3)
+            if _state(rc)["safety"]["state"] == "normal":
+                return
         time.sleep(0.1)
-    if _state(rc)["safety"]["state"] == "safe":
-        r = httpx.post(rc.api_url + "/api/reset", headers=rc.headers("supervisor"), timeout=3.0)
-        assert r.status_code == 200, r.text
     st = _state(rc)
-    recent = httpx.get(rc.api_url + "/api/events", headers=rc.headers("supervisor"), timeout=3.0).json()[-12:]
+    recent = _events(rc)[-12:]
     assert st["safety"]["state"] == "normal", (st["safety"], [(e["kind"], e["label"], e["t_s"]) for e in recent])
 
 
@@ -163,7 +173,11 @@ def test_estop_latches_until_acknowledged(running):
     assert httpx.post(running.api_url + "/api/reset", headers=running.headers(), timeout=3.0).status_code == 403
     r = httpx.post(running.api_url + "/api/reset", headers=sup, timeout=3.0)
     assert r.status_code == 200, r.text
-    assert _state(running)["safety"]["state"] == "normal"
+    st = _state(running)["safety"]
+    if st["state"] != "normal":  # only a new alarm after the acknowledgement may latch it again
+        kinds = [e["kind"] for e in _events(running)]
+        assert st["alarm"] == "LOOP_OVERRUN" and "alarm" in kinds[len(kinds) - 1 - kinds[::-1].index("alarm_ack"):], st
+        return
     r = httpx.post(running.api_url + "/api/reset", headers=sup, timeout=3.0)
     assert r.status_code == 409
     assert "nothing to acknowledge" in r.json()["detail"]

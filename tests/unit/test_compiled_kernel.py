@@ -46,7 +46,7 @@ def assert_rows_equal(a: np.ndarray, b: np.ndarray) -> None:
         np.testing.assert_array_equal(a[name], b[name], err_msg=name)
 
 
-@pytest.mark.parametrize("policy", ["constant", "move-pause-move"])
+@pytest.mark.parametrize("policy", ["constant", "move-pause-move", "cycle", "stop-after-puncture", "stage"])
 def test_one_compiled_run_equals_the_live_step_sample_by_sample(policy):
     s = settings(policy)
     n = int(18.0 / s.loop.dt_s)  # through contact and into the tissue
@@ -184,3 +184,18 @@ def test_a_virtual_trial_ends_once_the_participant_is_done():
     k = kernel(s, int(40.0 / s.loop.dt_s))
     ran = k.run(int(40.0 / s.loop.dt_s), done_hold_s=0.5)
     assert ran == m and k.plant.operator.mode == VM_DONE
+
+
+def test_reused_trial_rings_give_the_same_trial_as_fresh_ones():
+    from backend.plant.simulate import trial_rings
+
+    a, b = settings(seed=1), settings("move-pause-move", seed=2)
+    rings = trial_rings(int(9.0 / a.loop.dt_s))
+    first = run_trial(a, 9.0, rings=rings)
+    rows_a = first.samples.copy()
+    second = run_trial(b, 6.0, rings=rings)  # overwrites the same memory, from row 0
+    assert_rows_equal(second.samples, run_trial(b, 6.0).samples)
+    assert_rows_equal(rows_a, run_trial(a, 9.0).samples)
+    assert second.samples["seq"][0] == 1
+    with pytest.raises(ValueError, match="rings hold"):
+        run_trial(a, 10.0, rings=rings)

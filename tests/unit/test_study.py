@@ -118,3 +118,15 @@ def test_participants_range_and_direction_checks():
     assert d["wilcoxon_p_below_0.05_at_35"] and d["wilcoxon_p_below_0.05_at_55"] is None
     assert d["tip+shaft_false_positives_rise_with_depth"] and d["time_to_membrane_grows_with_depth_tip"]
     assert d["time_to_membrane_grows_with_depth_tip+shaft"] is None
+
+
+def test_a_chunk_of_jobs_on_shared_rings_scores_like_each_job_alone(monkeypatch):
+    monkeypatch.setattr(study, "MAX_TRIAL_S", 20.0)
+    proto = parse_protocol(TINY)
+    _, jobs = study.make_jobs(proto, 1, 3, study.Settings.build(env={}, preset="brain-phantom"),
+                              study.VirtualOperatorConfig())
+    together = study.run_chunk(jobs)
+    alone = [study.run_job(j) for j in jobs]
+    assert [r["score"] for r in together] == [r["score"] for r in alone]
+    assert [r["presses"] for r in together] == [r["presses"] for r in alone]
+    assert study.chunk_size(396, 2) == 50 and study.chunk_size(3, 8) == 1

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -48,3 +49,28 @@ def test_tip_forces_finite_and_non_negative_damping(depth, vel):
     f_el, cut, dcut = T.tip_force(tp, ts, depth, vel)
     assert all(math.isfinite(x) for x in (f_el, cut, dcut))
     assert f_el >= 0.0 and cut >= 0.0 and dcut >= 0.0
+
+
+def test_fast_tanh_is_within_a_few_ulp_of_numpy():
+    x = np.concatenate([np.linspace(-30.0, 30.0, 20001), np.logspace(-12, 1.5, 2000), -np.logspace(-12, 1.5, 2000)])
+    got = np.array([T._tanh(float(v)) for v in x])
+    want = np.tanh(x)
+    assert np.all(np.abs(got - want) <= 4 * np.spacing(np.abs(want)))
+
+
+def test_friction_relaxation_factors_follow_a_change_of_dt():
+    """The cached exp(-dt/tau) is per dt: switching dt gives what a fresh state at that dt gives."""
+    cfg = TissueConfig(layers=(LayerConfig(thickness_m=0.02, friction_n_per_m=18.0, shaft_grip_n=0.2),
+                               LayerConfig(thickness_m=0.03, friction_n_per_m=30.0, friction_relax_s=5.0)), membranes=())
+    tp = T.pack_tissue(cfg, 0.005)
+    ts = T.new_state(tp)
+    ts[T.S_FRONT] = 2.0  # two layers cut: their elements hold friction
+    ts[T.S_ELEM:T.S_ELEM + 4] = (0.05, 0.02, 0.03, 0.01)
+    fresh = ts.copy()
+    T.friction_step(tp, ts, 0.04, 1e-6, 1e-3, 2e-4)  # caches the factors for 0.2 ms
+    once = ts.copy()
+    ts[:] = fresh
+    ts[T.S_DECAY_DT] = 1e-4  # a stale cache for another dt must be recomputed, not used
+    T.friction_step(tp, ts, 0.04, 1e-6, 1e-3, 2e-4)
+    np.testing.assert_array_equal(ts, once)
+    assert once[T.S_DECAY_DT] == 2e-4

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings as hsettings, strategies as st
 
-from backend._jit import njit
+from numba import njit  # uncached on purpose: numba's cache would miss edits to the callees
 from backend.config import ConfigError, OperatorConfig
 from backend.plant import virtual_operator as vo
 from backend.plant.operator import make_operator
@@ -243,3 +243,20 @@ def test_conservative_and_long_searching_persons_press_on_less_growth():
     conservative, _, _, _ = drive(dataclasses.replace(STEADY, strategy=0.5), felt)
     urgent, _, _, _ = drive(dataclasses.replace(STEADY, urgency_s=10.0), felt)
     assert conservative[0] < base[0] and urgent[0] < base[0]
+
+
+def test_the_depth_stop_ends_the_insertion_like_a_felt_puncture():
+    """At the target (the study's depth stop) a person who felt nothing holds, withdraws and is done."""
+    op = vo.VirtualOperator(STEADY, START, TARGET, 4)
+    modes, pos = [], []
+    for _ in range(int(60.0 / DT)):
+        x, _ = op.update(DT, 0.1, math.nan, 0.0)  # air-like force: no contact, no puncture, no press
+        modes.append(op.mode)
+        pos.append(x)
+        if op.mode == vo.VM_DONE:
+            break
+    assert op.mode == vo.VM_DONE and not op.pressed and math.isnan(op.press_t_s)
+    i_hold = modes.index(vo.VM_HOLD)
+    assert pos[i_hold] <= TARGET + 1e-9 and pos[i_hold - 1] < TARGET
+    assert modes.index(vo.VM_WITHDRAW) - i_hold == pytest.approx(STEADY.hold_s / DT, abs=2)
+    assert pos[-1] == pytest.approx(pos[i_hold] - STEADY.withdraw_m)
