@@ -16,7 +16,6 @@ import argparse
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -39,7 +38,7 @@ def main() -> int:
     _, jobs = study.make_jobs(proto, args.participants, args.seed, base, VirtualOperatorConfig())
     load0 = os.getloadavg()
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(args.workers) as ex:
+    with study.make_executor(args.workers) as ex:
         results = study.run_jobs(jobs, ex, study.Progress(len(jobs), "study benchmark"),
                                  study.chunk_size(len(jobs), args.workers))
     wall = time.perf_counter() - t0

@@ -319,10 +319,27 @@ def _participants_range(text: str) -> tuple[int, ...]:
     return tuple(range(a, b + 1))
 
 
-def _executor(workers: int) -> Executor:
+def _worker_init() -> None:
+    """A study worker uses one BLAS thread. Why: numpy's OpenBLAS otherwise keeps a thread per
+    core in every worker, busy-waiting after each small LAPACK call (the stability guard's
+    eigenvalues when a trial's kernel is built), and each worker's spinning threads took the
+    other worker's core: 2 workers ran the study no faster than 1 (25.3 s vs 25.4 s wall);
+    with one BLAS thread each, 13.1 s (benchmarks/study.py). The environment covers the BLAS
+    libraries loaded later in the worker (scipy brings its own), threadpoolctl those already loaded."""
+    import os
+
+    from threadpoolctl import threadpool_limits
+
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = "1"
+    threadpool_limits(limits=1, user_api="blas")
+
+
+def make_executor(workers: int) -> Executor:
+    """The process pool studies run on (`workers` processes, one BLAS thread each)."""
     if workers < 1:
         raise ConfigError(f"workers: must be >= 1, got {workers}")
-    return ProcessPoolExecutor(max_workers=workers)
+    return ProcessPoolExecutor(max_workers=workers, initializer=_worker_init)
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -332,7 +349,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.seed < 0:
         raise ConfigError("seed: must be >= 0")
     out = Path(args.out)
-    with _executor(args.workers) as ex:
+    with make_executor(args.workers) as ex:
         sessions = simulate_study(protocol, args.participants, args.seed, ex, workers=args.workers)
     doc = write_study(sessions, out, {"protocol": protocol.name, "participants": args.participants, "seed": args.seed,
                                       "population": dataclasses.asdict(VirtualOperatorConfig())})
@@ -350,7 +367,7 @@ def cmd_power(args: argparse.Namespace) -> int:
     ns = _participants_range(args.participants)
     if args.replicates < 1:
         raise ConfigError("replicates: must be >= 1")
-    with _executor(args.workers) as ex:
+    with make_executor(args.workers) as ex:
         if args.study:
             rows = load_trials_csv(Path(args.study) / "trials.csv")
             source = f"{args.study}/trials.csv"

@@ -130,3 +130,18 @@ def test_a_chunk_of_jobs_on_shared_rings_scores_like_each_job_alone(monkeypatch)
     assert [r["score"] for r in together] == [r["score"] for r in alone]
     assert [r["presses"] for r in together] == [r["presses"] for r in alone]
     assert study.chunk_size(396, 2) == 50 and study.chunk_size(3, 8) == 1
+
+
+def _blas_threads() -> list[int]:
+    from threadpoolctl import threadpool_info
+
+    return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+
+def test_study_workers_use_one_blas_thread():
+    """Spinning multi-threaded BLAS in each worker took the other worker's core (study.make_executor)."""
+    with study.make_executor(1) as ex:
+        threads = ex.submit(_blas_threads).result(timeout=60)
+    assert threads and all(n == 1 for n in threads)
+    with pytest.raises(study.ConfigError, match="workers"):
+        study.make_executor(0)
