@@ -400,6 +400,7 @@ class LoopConfig:
     # None = not pinned, so the scheduler may move it to a free CPU, e.g. when several loops share a machine).
     cpu: int | None = -1
     # Debug: the loop rewrites this JSON (wake-gap histograms, worst stalls) every second ("" = off).
+    # It costs loop time: a few system calls per wake and a file write each second.
     trace_path: str = ""
 
     @property

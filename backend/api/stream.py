@@ -201,6 +201,14 @@ def operator_may_see(msg, blinded: bool) -> bool:
     return msg.type in ("hello", "trial")
 
 
+def operator_view(msg, blinded: bool):
+    """What the operator role is shown of `msg`: None (hidden), the blinded copy of an event
+    during a trial session, or `msg` itself. The one rule for the stream, its backfill and REST."""
+    if not operator_may_see(msg, blinded):
+        return None
+    return blinded_event(msg) if blinded and msg.type == "event" else msg
+
+
 class TelemetryHub:
     """Reads the rings for the whole API process; REST handlers and WebSocket clients read from it."""
 
@@ -260,13 +268,13 @@ class TelemetryHub:
                 self.replay_status = ReplayStatus(int(row["code"]))
                 self.replay_speed = float(row["value"])
             self.recent_events.append(msg)
-            blinded = self.blind_operator()
             wire = Wire(msg)
-            op_wire = Wire(blinded_event(msg)) if blinded and operator_may_see(msg, True) else wire
+            op_msg = operator_view(msg, self.blind_operator())
+            op_wire = wire if op_msg is msg else None if op_msg is None else Wire(op_msg)
             for c in self.clients:
                 if c.role != "operator":
                     c.put_event(wire)
-                elif operator_may_see(msg, blinded):
+                elif op_wire is not None:
                     c.put_event(op_wire)
             fut = self._waiters.pop(msg.cmd_id, None) if msg.cmd_id else None
             if fut is not None and not fut.done():

@@ -182,9 +182,6 @@ class PathOperator:
         return int(self.s[OS_FELT])
 
 
-CyclingOperator = ConstantOperator = PathOperator  # the names the policies had as separate classes
-
-
 class ManualOperator:
     """The intended velocity comes live from a person (`set_velocity`), clamped to +-speed limit."""
 

@@ -45,11 +45,6 @@ def pack_sensors(dev: DeviceConfig, tissue: TissueConfig) -> np.ndarray:
     return sp
 
 
-def noise_per_sample(sp: np.ndarray) -> int:
-    """Standard normals one `measure` call draws (4 coaxial, 3 conventional)."""
-    return 4 if sp[P_COAX] > 0.5 else 3
-
-
 @njit
 def quantise(x_m, q_m):
     """The encoder's reading of position x_m (m) with quantum q_m (m): nearest step."""
@@ -65,7 +60,7 @@ def _clip(x, lim):
 def measure(sp, ss, rng, carriage_pos_m, out, dt_s, meas):
     """Fill `meas` from the beam forces in `out` (plant/device.py) and the carriage position (m).
 
-    Draws noise_per_sample(sp) normals from the generator state `rng` (plant/noise.py).
+    Draws 4 standard normals (coaxial) or 3 (conventional) from the generator state `rng` (plant/noise.py).
     dt_s = 0 (a reset) restarts the encoder velocity instead of updating it.
     """
     fs_t, fs_o = sp[P_FS_TIP], sp[P_FS_OTHER]

@@ -50,10 +50,9 @@ F_POS, F_K, F_RUP = 0, 1, 2
 # State (ts[...]).
 S_FRONT, S_TENT, S_CUT, S_GAP_END, S_EXIT_T, S_NPUNCT, S_NFIB, S_DECAY_DT = 0, 1, 2, 3, 4, 5, 6, 7
 S_ELEM = 8  # then per layer: bulk friction (N), grip friction (N); then per fibre: state;
-# then the friction step's working values (see `_work`): per element its relaxation factor
-# exp(-dt/tau) for dt = ts[S_DECAY_DT] (0: not computed yet), then the factor for tau = 1 s
-# (an element not in contact), then per element this step's sliding force before the
-# Stribeck factor (N), sticking stiffness (N/m) and relaxed force (N).
+# then the friction step's working values (see `_work`), one column each per element: its
+# relaxation factor exp(-dt/tau) for dt = ts[S_DECAY_DT] (0: not computed yet), and this step's
+# sliding force before the Stribeck factor (N), sticking stiffness (N/m) and relaxed force (N).
 W_DECAY, W_FC, W_KG, W_F0 = 0, 1, 2, 3  # work columns
 
 
@@ -94,7 +93,7 @@ def pack_tissue(cfg: TissueConfig, tip_to_shaft_m: float) -> np.ndarray:
 
 def new_state(tp: np.ndarray) -> np.ndarray:
     ne = 2 * int(tp[T_NL])
-    ts = np.zeros(S_ELEM + ne + int(tp[T_NF]) + 4 * ne + 1)
+    ts = np.zeros(S_ELEM + ne + int(tp[T_NF]) + 4 * ne)
     reset_state(tp, ts)
     return ts
 
@@ -103,8 +102,7 @@ def new_state(tp: np.ndarray) -> np.ndarray:
 def _work(tp, col):
     """Index in ts of the friction step's working column `col` (W_*) for element 0."""
     ne = 2 * int(tp[T_NL])
-    base = S_ELEM + ne + int(tp[T_NF])
-    return base + 1 + col * ne if col > 0 else base
+    return S_ELEM + ne + int(tp[T_NF]) + col * ne
 
 
 @njit
@@ -220,7 +218,6 @@ def _decays(tp, ts, dt_s):
     for j in range(nl):
         ts[w + 2 * j] = math.exp(-dt_s / _lay(tp, j, L_RELAX))
         ts[w + 2 * j + 1] = math.exp(-dt_s / _lay(tp, j, L_GRIP_RELAX))
-    ts[w + 2 * nl] = math.exp(-dt_s / 1.0)
     ts[S_DECAY_DT] = dt_s
 
 
@@ -263,12 +260,11 @@ def friction_step(tp, ts, depth_m, momentum, inertia, dt_s):
     f_fib = fibre_force(tp, ts, depth_m)
     ne = 2 * min(int(ts[S_FRONT]), nl)
     wd, wfc, wkg, wf0 = _work(tp, W_DECAY), _work(tp, W_FC), _work(tp, W_KG), _work(tp, W_F0)
-    idle = ts[wd + 2 * nl]
     for e in range(ne):  # this step's limits, stiffnesses and relaxed forces, the same in every pass
         fc, kg, on = _element(tp, ts, e, depth_m, shaft_m, exit_f)
         ts[wfc + e] = fc
         ts[wkg + e] = kg
-        ts[wf0 + e] = ts[S_ELEM + e] * (ts[wd + e] if on else idle)
+        ts[wf0 + e] = ts[S_ELEM + e] * ts[wd + e] if on else 0.0  # out of contact: no force held
     # Pass 1: every element sticks.
     v_guess = 0.0
     for it in range(3):

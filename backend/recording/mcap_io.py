@@ -185,7 +185,10 @@ class RecordingWriter:
 
 @dataclass
 class RecordingData:
-    """What a recording file holds: rows per topic, its metadata, whether it was cut short."""
+    """What a recording file holds: rows per topic, its metadata, whether it was cut short.
+
+    `rewritten` is True only on what `recover` returns when that call rewrote the file (the
+    "recovered" metadata flag, by contrast, stays in the file for good)."""
 
     path: Path
     rows: dict[str, np.ndarray]
@@ -193,6 +196,7 @@ class RecordingData:
     truncated: bool
     schemas: dict[str, str] = field(default_factory=dict)
     tail_error: str = ""
+    rewritten: bool = False
 
     @property
     def samples(self) -> np.ndarray:
@@ -292,7 +296,8 @@ def recover(path: str | Path, compression: str = "lz4") -> RecordingData:
     """Finish a file that lost its summary (kill -9): rewrite its complete chunks with a summary.
 
     The rewrite goes to a temporary file that replaces the original only once it is fsynced,
-    so a crash during recovery leaves the truncated original intact. Returns what was kept.
+    so a crash during recovery leaves the truncated original intact. Returns what was kept, with
+    `rewritten` set if this call rewrote the file (a finished file is returned as read, unchanged).
     """
     path = Path(path)
     data = read_recording(path)
@@ -316,4 +321,4 @@ def recover(path: str | Path, compression: str = "lz4") -> RecordingData:
         os.fsync(dir_fd)
     finally:
         os.close(dir_fd)
-    return RecordingData(path, data.rows, meta, False, data.schemas, data.tail_error)
+    return RecordingData(path, data.rows, meta, False, data.schemas, data.tail_error, rewritten=True)

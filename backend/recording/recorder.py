@@ -12,7 +12,9 @@
   an I/O error, a full disk or a dead writer process raises RECORDER_FAULT (the loop goes to its
   safe state) and refuses new recordings. The loop is never blocked: alarms travel as commands
   on the loop's queue, and the writer process only reads the rings.
-- At start, files a crash left open (row status 'open', writer's flock free) are finished.
+- At start, files without summary are finished: those a crash left open (row status 'open',
+  writer's flock free; they become 'recovered') and those abandoned at a fault (they stay
+  'faulted', with the reason).
 """
 
 from __future__ import annotations
@@ -91,8 +93,12 @@ class Recorder:
         self._paths = {RUN: "", TRIAL: ""}
         self._trial: tuple[str, int] | None = None
         self._store_failed = False
-        self._lock = threading.RLock()  # fault state, the open trial
+        self._lock = threading.RLock()  # the open trial (held across a request to the writer)
+        # Only the first-fault check: the monitor thread sets faults and must never wait for
+        # `_lock`, or a request holding it would never get the reply the monitor passes on.
+        self._fault_lock = threading.Lock()
         self._req_lock = threading.Lock()  # one request to the writer process at a time
+        self._req_n = 0  # number of the last request; the writer echoes it in its reply
         self._replies: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
         self._stopping = False
@@ -129,14 +135,15 @@ class Recorder:
         child.close()
         try:
             reply = self._conn.recv() if self._conn.poll(_START_TIMEOUT_S) else (
-                "error", f"the recorder's writer process did not start within {_START_TIMEOUT_S:.0f} s")
+                "error", 0, f"the recorder's writer process did not start within {_START_TIMEOUT_S:.0f} s")
         except (EOFError, OSError):
-            reply = ("error", f"the recorder's writer process exited at start (exit code {self._proc.exitcode})")
+            reply = ("error", 0,
+                     f"the recorder's writer process exited at start (exit code {self._proc.exitcode})")
         if reply[0] != "ok":
             self._kill_writer()
-            self._set_fault(reply[1])
-            raise RecorderFault(f"recording refused: {reply[1]}")
-        self.writer_priority = reply[1]
+            self._set_fault(reply[2])
+            raise RecorderFault(f"recording refused: {reply[2]}")
+        self.writer_priority = reply[2]
         self._threads = [
             threading.Thread(target=self._monitor_thread, name="recorder-monitor", daemon=True),
             threading.Thread(target=self._events_thread, name="recorder-events", daemon=True),
@@ -205,7 +212,9 @@ class Recorder:
             except OSError as exc:
                 self.store.update_recording(rec["id"], detail=f"{rec['detail']}; recovery failed: {exc}".lstrip("; "))
                 continue
-            rewritten = data.metadata.get("recovered") == "true"  # it had no summary
+            # This call's rewrite, not the file's "recovered" flag: that one stays in the file,
+            # and a faulted row already finished at an earlier start must not be handled again.
+            rewritten = data.rewritten
             if not crashed and not rewritten:
                 continue
             s = data.samples
@@ -299,11 +308,22 @@ class Recorder:
             self._store_failed = True
 
     def _request(self, msg: tuple):
-        """Send one request to the writer process and wait for its answer; RecorderFault on error."""
+        """Send one request `(kind, *args)` to the writer process and wait for its answer; RecorderFault on error.
+
+        The request goes out numbered, `(kind, n, *args)`, and the reply `(ok|error, n, value)`
+        echoes n: a late reply to an earlier request that timed out is dropped, never taken as
+        this one's answer."""
         with self._req_lock:
+            self._req_n += 1
+            n = self._req_n
+            clock = MonotonicClock()
+            deadline_s = clock.now_s() + _REQUEST_TIMEOUT_S
             try:
-                self._conn.send(msg)
-                kind, value = self._replies.get(timeout=_REQUEST_TIMEOUT_S)
+                self._conn.send((msg[0], n, *msg[1:]))
+                while True:
+                    kind, reply_n, value = self._replies.get(timeout=max(0.0, deadline_s - clock.now_s()))
+                    if reply_n == n:
+                        break
             except (OSError, ValueError, queue.Empty):
                 kind, value = "error", "the recorder's writer process does not answer"
         if kind != "ok":
@@ -351,7 +371,7 @@ class Recorder:
 
     # -- faults -------------------------------------------------------------------------
     def _set_fault(self, reason: str) -> None:
-        with self._lock:
+        with self._fault_lock:
             first = not self.fault
             if first:
                 self.fault = reason

@@ -19,9 +19,11 @@ loop time is stamped by the API a little before the file opens; the rows in betw
 overlaps it by those few milliseconds.
 
 Protocol over one duplex Pipe (the API-side `Recorder` is the other end):
-- requests: ("open_trial", Target, from_t_s | None) -> ("ok", None) | ("error", reason);
-  ("close_trial",) -> ("ok", (status, counters)) | ("error", reason);
-  ("stop",) -> ("ok", {slot: (status, counters)}), then the process exits.
+- at start: ("ok", 0, priority) | ("error", 0, reason).
+- requests carry a number n that the reply echoes (the API drops a late reply to a request it
+  gave up on): ("open_trial", n, Target, from_t_s | None) -> ("ok", n, None) | ("error", n, reason);
+  ("close_trial", n) -> ("ok", n, (status, counters)) | ("error", n, reason);
+  ("stop", n) -> ("ok", n, {slot: (status, counters)}), then the process exits.
 - reports, unsolicited: ("fault", reason) once, at the first I/O error (every file is then
   abandoned without summary: recovery finishes them at the next start); ("behind", flag)
   when the backlog crosses `behind_fraction` of the sample ring or rows were overwritten
@@ -52,10 +54,11 @@ WRITER_NICE = -5  # the loop's fallback is -10
 BATCH_ROWS = 2500  # rows read per ring copy when catching up (0.5 s of samples)
 BACKFILL_ROWS = 5000  # how far back (1 s at 5 kHz) a trial file takes rows from before its opening
 
-# Shared counters: ring cursor, rows lost, behind and fault flags, then per slot
+# Shared counters: ring cursor, rows lost, behind flag, then per slot
 # (samples, events, first sample seq, last sample seq, recording id); -1 = none.
-C_CURSOR, C_LOST, C_BEHIND, C_FAULT = 0, 1, 2, 3
-_SLOT_BASE, _SLOT_FIELDS = 4, 5
+# (A fault travels as the ("fault", reason) report, not as a counter.)
+C_CURSOR, C_LOST, C_BEHIND = 0, 1, 2
+_SLOT_BASE, _SLOT_FIELDS = 3, 5
 F_SAMPLES, F_EVENTS, F_FIRST, F_LAST, F_REC_ID = range(_SLOT_FIELDS)
 N_COUNTERS = _SLOT_BASE + _SLOT_FIELDS * len(SLOTS)
 
@@ -176,7 +179,6 @@ class RingWriter:
     def _fail(self, reason: str) -> None:
         if not self.fault:
             self.fault = reason
-            self.counters[C_FAULT] = 1
         for slot in SLOTS:
             w = self.writers[slot]
             if w is not None:
@@ -303,9 +305,9 @@ def writer_main(settings: Settings, shm_name: str, capacities: tuple[int, int], 
         try:
             core.open(RUN, run_target)
         except OSError as exc:
-            conn.send(("error", str(exc)))
+            conn.send(("error", 0, str(exc)))
             return
-        conn.send(("ok", priority))
+        conn.send(("ok", 0, priority))
         threading.Thread(target=_fsync_loop, args=(core, cfg.fsync_period_s, stop), name="recorder-fsync",
                          daemon=True).start()
         _serve(core, conn, parent, cfg.flush_period_s)
@@ -326,7 +328,7 @@ def _serve(core: RingWriter, conn, parent: int, period_s: float) -> None:
             while conn.poll(period_s if core.fault else 0):
                 msg = conn.recv()
                 if msg[0] == "stop":
-                    conn.send(("ok", core.close_all()))
+                    conn.send(("ok", msg[1], core.close_all()))
                     return
                 conn.send(_handle(core, msg))
         except (EOFError, OSError):
@@ -361,12 +363,14 @@ def _serve(core: RingWriter, conn, parent: int, period_s: float) -> None:
 
 
 def _handle(core: RingWriter, msg: tuple) -> tuple:
+    """The reply to one numbered request `(kind, n, *args)`: `(ok|error, n, value)`."""
+    kind, n = msg[0], msg[1]
     try:
-        if msg[0] == "open_trial":
-            core.open(TRIAL, msg[1], msg[2])
-            return ("ok", None)
-        if msg[0] == "close_trial":
-            return ("ok", core.close(TRIAL))
-        return ("error", f"unknown request {msg[0]!r}")
+        if kind == "open_trial":
+            core.open(TRIAL, msg[2], msg[3])
+            return ("ok", n, None)
+        if kind == "close_trial":
+            return ("ok", n, core.close(TRIAL))
+        return ("error", n, f"unknown request {kind!r}")
     except (OSError, ValueError) as exc:
-        return ("error", str(exc))
+        return ("error", n, str(exc))

@@ -24,8 +24,8 @@ from backend.estimation.detectors import DS_CHANGED, DS_CONFIDENCE, DS_PHASE, de
 from backend.estimation.friction import ES_DIST, ES_PARAM, ES_TIP, estimator_step
 from backend.plant.batch import sim_step
 from backend.plant.device import V_H, X_H
-from backend.plant.operator import operator_step
-from backend.plant.virtual_operator import KIND_VIRTUAL, VM_DONE, VS_MODE, VS_POS, VS_VEL
+from backend.plant.operator import OS_POS, OS_VEL, operator_step
+from backend.plant.virtual_operator import KIND_VIRTUAL, VM_DONE, VS_MODE
 from backend.types import (
     ALARM_PRIORITY, RD_ACT, RD_DEPTH, RD_HAND, RD_POS, RD_SHAFT, RD_T, RD_TIP, RD_TOTAL, RD_TRUE_FRICTION,
     RD_TRUE_LAYER, RD_TRUE_MEMBRANE, RD_TRUE_PUNCTURES, RD_TRUE_TIP, RD_VEL, AlarmCode, EventKind, SafetyState,
@@ -164,15 +164,15 @@ def run_operator(dp, ds, tp, ts, out, sp, ss, rng, meas, rd, op_p, op_s, n,
 
     As SimPlant.operator_step + Kernel.step would do it: the operator decides from the last
     reading, the plant steps, the pipeline runs, then the operator's press is published.
-    With done_hold_s >= 0
-    the run ends once a virtual operator has been done (withdrawn and holding) for that long
-    (s): nothing the trial is scored on happens after. Returns the number of steps run.
+    With done_hold_s >= 0 the run ends once a virtual operator has been done (withdrawn and
+    holding) for that long (s): nothing the trial is scored on happens after. Returns the
+    number of steps run.
     """
     held = -1
     hold_steps = int(done_hold_s / dt_s + 0.5) if done_hold_s >= 0.0 and op_p[0] == KIND_VIRTUAL else -1
     for i in range(n):
         pressed = operator_step(op_p, op_s, rd[RD_HAND], ds[X_H], ds[V_H], dt_s)
-        sim_pipeline_step(dp, ds, tp, ts, out, sp, ss, rng, meas, rd, op_s[VS_POS], op_s[VS_VEL],
+        sim_pipeline_step(dp, ds, tp, ts, out, sp, ss, rng, meas, rd, op_s[OS_POS], op_s[OS_VEL],
                           sfp, sfs, cp, cs, dtp, dts, ep, es, kc, rows, head, ev, evhead, 0.0, dt_s)
         if pressed != 0:
             press(ev, evhead, kc, rd, 0)

@@ -55,8 +55,8 @@ class LoopStartError(RuntimeError):
 
 def _percentiles(values: np.ndarray, scratch: np.ndarray) -> tuple[float, float]:
     """(p50, p99) of `values` (shape (n,), n >= 1) by nearest rank, partitioning a copy in
-    `scratch` (shape >= (n,)): one partial sort instead of np.percentile's two, since this runs
-    inside the loop every 0.1 s."""
+    `scratch` (shape >= (n,)): unlike np.percentile it allocates no copy and does no
+    interpolation, since this runs inside the loop every STATS_PERIOD_S."""
     n = values.shape[0]
     w = scratch[:n]
     w[:] = values
@@ -127,13 +127,14 @@ def _real_time(cfg: LoopConfig) -> RealTime:
     return RealTime(fifo=fifo, cpu=cpu, spin=fifo and cfg.spin_s > 0.0, warnings=tuple(warnings))
 
 
-def sleep_until(clock: MonotonicClock, deadline_s: float, spin_s: float) -> None:
-    """Sleep until `spin_s` before `deadline_s` (monotonic s), then spin on the clock until it.
+def sleep_until(clock: MonotonicClock, deadline_s: float, spin_s: float, min_sleep_s: float = 0.0) -> None:
+    """Sleep until `spin_s` before `deadline_s` (monotonic s), but at least `min_sleep_s`, then
+    spin on the clock until the deadline.
 
     The OS wakes a sleeper late by its timer slack and scheduling latency; spinning the last
     `spin_s` takes that lateness out of the wake, at the price of `spin_s` of CPU per wake.
     """
-    rest = deadline_s - clock.now_s() - spin_s
+    rest = max(deadline_s - clock.now_s() - spin_s, min_sleep_s)
     if rest > 0.0:
         clock.sleep_s(rest)
     if spin_s > 0.0:
@@ -146,6 +147,7 @@ def sleep_until(clock: MonotonicClock, deadline_s: float, spin_s: float) -> None
 # (a replay at a speed the machine cannot reach) still yields its CPU between batches.
 MIN_SLEEP_S = 0.00005
 TRACE_PERIOD_S = 1.0
+STATS_PERIOD_S = 0.1  # loop statistics published this often (s)
 
 
 def _open_schedstat() -> int:
@@ -199,8 +201,7 @@ WARM_UP_STEPS = 20
 def private_kernel(settings: Settings, sample_rows: int = 4096) -> Kernel:
     """A kernel on its own plant and private (non-shared) rings, for warm-up and measurements
     off the live loop; the caller closes `kernel.plant`."""
-    samples = Ring(memoryview(bytearray(Ring.nbytes(SAMPLE_DTYPE, sample_rows))), 0, SAMPLE_DTYPE, sample_rows)
-    events = Ring(memoryview(bytearray(Ring.nbytes(EVENT_DTYPE, 256))), 0, EVENT_DTYPE, 256)
+    samples, events = Ring.in_memory(SAMPLE_DTYPE, sample_rows), Ring.in_memory(EVENT_DTYPE, 256)
     plant = make_plant(settings.plant, settings)
     try:
         return Kernel(settings, plant, samples, events)
@@ -267,7 +268,9 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
 
     t0 = clock.now_s()
     pacer = Pacer(dt, t0, max_backlog_s=REPLAY_MAX_BACKLOG_S if replay else None)
-    trace = WakeTrace(t0)
+    # The wake trace and its stall context (two system calls per wake) only when asked for.
+    tracing = bool(cfg.trace_path)
+    trace = WakeTrace(t0) if tracing else None
     stats[Stat.PID] = os.getpid()
     stats[Stat.STARTED_WALL_S] = t0
     stats[Stat.EPOCH_WALL_S] = wall_time_s() - (clock.now_s() - t0)
@@ -277,13 +280,11 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
     ready.set()
     steps = 0
     due = 0
-    next_stats = t0 + 0.1
+    next_stats = t0 + STATS_PERIOD_S
     next_parent_check = t0 + 0.2
     next_trace = t0 + TRACE_PERIOD_S if cfg.trace_path else math.inf
     planned = t0
     last_command = ""
-    # Stall context costs two system calls per wake: only when tracing.
-    tracing = bool(cfg.trace_path)
     ru_slept = getrusage(RUSAGE_THREAD)
     sched_fd = _open_schedstat() if tracing else -1
     delay_slept = _run_delay_s(sched_fd)
@@ -301,8 +302,8 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
                            major_faults=ru.ru_majflt - ru_slept.ru_majflt,
                            runqueue_wait_ms=round((_run_delay_s(sched_fd) - delay_slept) * 1e3, 3),
                            cpu_steal_ms_since_trace=round((_steal_s(rt.cpu) - steal_traced) * 1e3, 1),
-                           since_stats_ms=round((woke - next_stats + 0.1) * 1e3, 3))
-            else:
+                           since_stats_ms=round((woke - next_stats + STATS_PERIOD_S) * 1e3, 3))
+            elif tracing:
                 trace.wake(woke, planned)
             # Commands apply between samples, in arrival order.
             n_commands = 0
@@ -348,11 +349,11 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
                     overruns += 1
                 if lag > lag_max:
                     lag_max = lag
-            t_stepped = now_fn()
+            t_stepped = now_fn() if tracing else 0.0
             # Bookkeeping runs right after a batch: the next wake is the furthest away then.
             if now >= next_stats:
                 _publish_stats(stats, now, kernel, due, lags, costs, scratch, filled, overruns, lag_max)
-                next_stats = now + 0.1
+                next_stats = now + STATS_PERIOD_S
             elif now >= next_trace:
                 _write_trace(cfg.trace_path, rt, trace, steps, due)
                 steal_traced = _steal_s(rt.cpu)
@@ -362,12 +363,13 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
                     return  # parent died: never leave an orphan driving the plant
                 next_parent_check = now + 0.2
             t_done = now_fn()
-            trace.work(woke, t_commands, t_stepped - now, t_done - t_stepped, n_steps, n_commands, last_command)
+            if tracing:
+                trace.work(woke, t_commands, t_stepped - now, t_done - t_stepped, n_steps, n_commands, last_command)
             planned = max(pacer.next_wake_s(steps, t_done, wake_steps, cfg.wake_period_s), t_done + MIN_SLEEP_S)
             if tracing:
                 ru_slept = getrusage(RUSAGE_THREAD)
                 delay_slept = _run_delay_s(sched_fd)
-            sleep_until(clock, planned, spin_s)
+            sleep_until(clock, planned, spin_s, MIN_SLEEP_S)
     finally:
         stats[Stat.RUNNING] = 0.0
         if tracing:

@@ -167,9 +167,9 @@ class WakeTrace:
         self._prev_s = t0_s
 
     def wake(self, now_s: float, planned_s: float, **context) -> None:
-        """The loop woke at `now_s`, having planned to wake at `planned_s`; `context` (e.g. the
-        process's involuntary context switches and page faults since the last wake) is kept
-        with a stall."""
+        """The loop woke at `now_s`, having planned to wake at `planned_s`; `context` (what the
+        loop passes: page faults, run-queue wait and CPU steal since it slept, time since the
+        last stats publish) is kept with a stall."""
         gap = now_s - self._prev_s
         late = now_s - planned_s
         self._prev_s = now_s

@@ -87,8 +87,8 @@ def trial_settings(base: Settings, sched: ScheduledTrial, person: VirtualOperato
 
 def run_job(job: TrialJob, rings: tuple | None = None) -> dict:
     """Simulate and score one trial; returns the score dict plus the presses (t, depth, pos).
-    `rings` (simulate.trial_rings) are reused if given and large enough."""
-    from backend.plant.simulate import run_trial, trial_rings
+    `rings` (simulate.trial_rings, for MAX_TRIAL_S) are reused if given."""
+    from backend.plant.simulate import run_trial
     from backend.trials.protocol import Condition
     from backend.trials.scoring import SOURCE_TRUTH, score_trial
     from backend.types import EventKind
@@ -96,9 +96,6 @@ def run_job(job: TrialJob, rings: tuple | None = None) -> dict:
     cond = Condition(**dict(job.condition))
     sched = ScheduledTrial(job.trial_index, False, cond)
     settings, seconds = trial_settings(job.settings, sched, job.person, job.virtual_seed)
-    n = int(round(seconds / settings.loop.dt_s))
-    if rings is None or rings[0].capacity < n:
-        rings = trial_rings(n)
     trial = run_trial(settings, seconds, DONE_HOLD_S, rings)
     ev = trial.events
     mine = ev[(ev["kind"] == int(EventKind.PRESS)) & (ev["cmd_id"] == 0)]  # the virtual operator's presses
@@ -110,7 +107,7 @@ def run_job(job: TrialJob, rings: tuple | None = None) -> dict:
 
 
 def run_chunk(jobs: list[TrialJob]) -> list[dict]:
-    """Several jobs one after another, on one pair of rings sized for the longest.
+    """Several jobs one after another, on one pair of rings long enough for any trial (MAX_TRIAL_S).
 
     Why: a fresh ring for every trial is fresh memory, and on this VM a page fault costs
     ~10 us per 4 KB, i.e. a 50 s trial's 46 MB of rows cost more to fault in than to simulate.
@@ -324,7 +321,7 @@ def _worker_init() -> None:
     core in every worker, busy-waiting after each small LAPACK call (the stability guard's
     eigenvalues when a trial's kernel is built), and each worker's spinning threads took the
     other worker's core: 2 workers ran the study no faster than 1 (25.3 s vs 25.4 s wall);
-    with one BLAS thread each, 13.1 s (benchmarks/study.py). The environment covers the BLAS
+    with one BLAS thread each, 12.7 s (benchmarks/study.py). The environment covers the BLAS
     libraries loaded later in the worker (scipy brings its own), threadpoolctl those already loaded."""
     import os
 

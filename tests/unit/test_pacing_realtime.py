@@ -117,6 +117,16 @@ def test_sleep_only_and_a_passed_deadline():
     assert c.slept == [] and c.reads == 2
 
 
+def test_a_loop_behind_still_sleeps_its_minimum_instead_of_spinning():
+    """Behind (the deadline is within the spin window or passed), a SCHED_FIFO loop must still yield its CPU."""
+    c = FakeClock(10.0)
+    loop.sleep_until(c, 10.00005, spin_s=100e-6, min_sleep_s=loop.MIN_SLEEP_S)
+    assert c.slept == [loop.MIN_SLEEP_S]
+    c = FakeClock(10.0)
+    loop.sleep_until(c, 10.001, spin_s=100e-6, min_sleep_s=loop.MIN_SLEEP_S)
+    assert c.slept == [pytest.approx(0.001 - 100e-6 - 1e-6)]  # far from the deadline: unchanged
+
+
 @settings(max_examples=100, deadline=None)
 @given(arrays(np.float64, st.integers(1, 3000), elements=st.floats(-1.0, 1.0)))
 def test_in_loop_percentiles_are_nearest_rank_order_statistics(values):

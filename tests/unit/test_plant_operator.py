@@ -9,7 +9,7 @@ import pytest
 
 from backend.config import OperatorConfig, Settings
 from backend.plant import make_plant
-from backend.plant.operator import ConstantOperator
+from backend.plant.operator import PathOperator
 from backend.plant.presets import with_membranes
 from backend.runtime.kernel import Kernel
 from backend.runtime.ring import Ring
@@ -84,7 +84,7 @@ def test_no_felt_puncture_while_moving_through_air_and_homogeneous_cutting():
 
 def test_surge_detector_fires_on_a_jump_and_holds_the_hand_position():
     cfg = OperatorConfig(policy="stop-after-puncture", reaction_s=0.1)
-    op = ConstantOperator(cfg)
+    op = PathOperator(cfg)
     hand = cfg.start_pos_m
     for _ in range(1000):  # hand tracks the intended 2 mm/s: nothing felt
         x, v = op.update(DT, 1.0, hand, cfg.speed_mps)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import errno
 import functools
+import multiprocessing as mp
 import os
 import signal
 import threading
@@ -14,14 +15,15 @@ import numpy as np
 import pytest
 
 from backend.config import RecordingConfig, Settings
-from backend.recording.mcap_io import read_recording
+from backend.recording import recorder as recorder_mod
+from backend.recording.mcap_io import EVENTS_TOPIC, SAMPLES_TOPIC, RecordingWriter, read_recording
 from backend.recording.recorder import Recorder, RecorderFault
-from backend.recording.store import Store
+from backend.recording.store import STORE_FILE, Store
 from backend.recording.writer import (
     C_BEHIND, C_LOST, F_FIRST, F_LAST, F_SAMPLES, N_COUNTERS, RUN, TRIAL, RingWriter, Target, counter_index,
 )
 from backend.runtime.ring import Telemetry
-from backend.types import SAMPLE_DTYPE, AlarmCode, EventKind
+from backend.types import EVENT_DTYPE, SAMPLE_DTYPE, AlarmCode, EventKind
 from tests import faultfs
 
 CAP = 8192
@@ -287,6 +289,85 @@ def test_crashed_backend_recording_is_recovered_on_next_start(tmp_path):
         assert not data.truncated and data.samples.tobytes() == rows.tobytes()
     finally:
         c.close()
+
+
+def test_a_faulted_file_is_finished_once_not_at_every_start(h):
+    # A file abandoned at a fault: chunks on disk, no summary; its row says faulted, with the reason.
+    h.rec.data_dir.mkdir(parents=True)
+    st = Store(h.rec.data_dir / STORE_FILE)
+    h.rec.store = st
+    path = h.rec.data_dir / "abandoned.mcap"
+    rows = np.zeros(100, SAMPLE_DTYPE)
+    rows["seq"] = np.arange(1, 101)
+    rows["t_s"] = rows["seq"] / 5000.0
+    w = RecordingWriter(path, {SAMPLES_TOPIC: SAMPLE_DTYPE, EVENTS_TOPIC: EVENT_DTYPE}, {})
+    w.write(SAMPLES_TOPIC, rows)
+    w.flush()
+    w.abandon()
+    rec_id = st.open_recording(st.begin_run(0.0, "test", "{}"), str(path), 0.0)
+    st.update_recording(rec_id, status="faulted", detail="disk full")
+    handled = [[r["id"] for r in h.rec.recover_open()] for _ in range(3)]
+    row = [r for r in st.recordings() if r["id"] == rec_id][0]
+    st.close()
+    h.rec.store = None
+    assert handled == [[rec_id], [], []]  # rewritten by the first start only
+    assert (row["status"], row["detail"], row["samples"]) == ("faulted", "disk full; finished at the next start", 100)
+    data = read_recording(path)
+    assert not data.truncated and data.samples.tobytes() == rows.tobytes()
+
+
+def _fake_writer(h):
+    """The test plays the writer process on the other end of the recorder's pipe, monitor thread running."""
+    h.rec._conn, writer_end = mp.Pipe(duplex=True)
+    monitor = threading.Thread(target=h.rec._monitor_thread, daemon=True)
+    monitor.start()
+
+    def done() -> None:
+        h.rec._stopping = True
+        writer_end.close()
+        monitor.join(5.0)
+        h.rec._conn.close()
+    return writer_end, done
+
+
+def test_a_fault_report_during_a_request_does_not_hold_up_its_reply(h):
+    # close_trial holds the trial lock while it waits; the monitor, handed a fault report first,
+    # must still pass the reply on (it used to wait for that lock: "does not answer" after 10 s).
+    writer, done = _fake_writer(h)
+    try:
+        h.rec._trial = ("s1", 0)
+        t = threading.Thread(target=h.rec.close_trial)
+        t.start()
+        kind, n = writer.recv()
+        assert kind == "close_trial"
+        writer.send(("fault", "disk full"))
+        writer.send(("ok", n, ("faulted", {})))
+        t.join(60.0)
+        assert not t.is_alive()
+        assert h.rec.fault == "disk full" and h.alarms == [AlarmCode.RECORDER_FAULT]
+    finally:
+        done()
+
+
+def test_a_late_reply_is_not_taken_as_the_next_requests_answer(h, monkeypatch):
+    monkeypatch.setattr(recorder_mod, "_REQUEST_TIMEOUT_S", 0.05)
+    writer, done = _fake_writer(h)
+    try:
+        with pytest.raises(RecorderFault, match="does not answer"):
+            h.rec._request(("close_trial",))  # the writer does not answer in time ...
+        kind, n1 = writer.recv()
+        writer.send(("ok", n1, ("closed", {"samples": 1})))  # ... and its reply comes late
+        monkeypatch.setattr(recorder_mod, "_REQUEST_TIMEOUT_S", 60.0)
+        answer = []
+        t = threading.Thread(target=lambda: answer.append(h.rec._request(("stop",))))
+        t.start()
+        kind, n2 = writer.recv()
+        assert (kind, n2 != n1) == ("stop", True)
+        writer.send(("ok", n2, {RUN: ("closed", {"samples": 2})}))
+        t.join(60.0)
+        assert answer == [{RUN: ("closed", {"samples": 2})}]  # its own answer, not close_trial's
+    finally:
+        done()
 
 
 # -- RingWriter, in this process ---------------------------------------------------------------------------

@@ -158,3 +158,18 @@ def test_a_blinded_operator_gets_press_events_without_depth():
     assert op.tip_depth_m is None and op.pos_m is None and "mm" not in op.message
     assert (op.seq, op.kind, op.value) == (4, "press", 2.0)
     assert "35" not in op.model_dump_json()  # nothing in the wire text gives the depth away
+
+
+def test_the_operator_view_is_one_rule_for_stream_backfill_and_rest():
+    from backend.api.stream import event_msg, operator_view
+    from backend.types import EVENT_DTYPE, EventKind
+
+    row = np.zeros(1, dtype=EVENT_DTYPE)[0]
+    row["seq"], row["kind"], row["tip_depth_m"], row["pos_m"], row["value"] = 5, EventKind.PRESS, 0.0351, 0.0501, 1.0
+    press = event_msg(row)
+    row["kind"], row["value"] = EventKind.PHANTOM, 0.035
+    phantom = event_msg(row)
+    assert operator_view(press, False) is press and operator_view(phantom, False) is phantom  # no session
+    seen = operator_view(press, True)
+    assert seen.tip_depth_m is None and seen.pos_m is None and seen.seq == 5
+    assert operator_view(phantom, True) is None  # the condition never reaches the operator

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
 
 from backend.api.auth import Role
 from backend.api.deps import Runtime, get_runtime, require
-from backend.api.stream import blinded_event, operator_may_see
+from backend.api.stream import operator_view
 from backend.api.schemas import CommandAck, ControlRequest, ErrorBody, EventMsg, PressAck
 from backend.recording.recorder import RecorderFault
 from backend.runtime.kernel import CMD_ACK, CMD_CONTROL, CMD_ESTOP, CMD_PRESS, GAIN_FIELDS
@@ -65,7 +65,7 @@ async def press(request: Request, rt: Runtime = Depends(get_runtime),
     if session is not None and session.running is None:
         raise HTTPException(status.HTTP_409_CONFLICT, "no trial is running: wait until the trial is started")
     ev = await send_and_wait(rt, CMD_PRESS, role=role)
-    hide = session is not None and role != Role.SUPERVISOR  # blinding: the depth would reveal the membrane's
+    hide = role == Role.OPERATOR and rt.hub.blind_operator()  # blinding: the depth would reveal the membrane's
     ack = PressAck(press_id=int(ev.value), event_seq=ev.seq, loop_time_s=ev.t_s, seq=ev.sample_seq,
                    pos_m=None if hide else ev.pos_m, tip_depth_m=None if hide else ev.tip_depth_m)
     if session is not None and session.running is not None:
@@ -127,6 +127,7 @@ async def reset(rt: Runtime = Depends(get_runtime), role: Role = Depends(require
 def events(rt: Runtime = Depends(get_runtime), role: Role = Depends(require(Role.OPERATOR)),
            since: int = Query(0, ge=0, description="only events with seq > since"),
            kind: str | None = Query(None, description="filter by kind, e.g. press")) -> list[EventMsg]:
-    blinded = role == Role.OPERATOR and rt.hub.blind_operator()
-    return [blinded_event(e) if blinded else e for e in rt.hub.recent_events
-            if e.seq > since and (kind is None or e.kind == kind) and (not blinded or operator_may_see(e, True))]
+    blinded = rt.hub.blind_operator()
+    shown = (e if role != Role.OPERATOR else operator_view(e, blinded) for e in rt.hub.recent_events
+             if e.seq > since and (kind is None or e.kind == kind))
+    return [e for e in shown if e is not None]

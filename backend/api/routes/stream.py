@@ -7,7 +7,7 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
 from backend import __version__
 from backend.api.routes.replay import replay_state
 from backend.api.schemas import HelloMsg
-from backend.api.stream import StreamClient, operator_may_see
+from backend.api.stream import StreamClient, operator_view
 from backend.types import DISPLAY_CHANNELS
 
 router = APIRouter(prefix="/api", tags=["stream"])
@@ -38,8 +38,8 @@ async def stream(ws: WebSocket) -> None:
         await ws.send_text(hello.model_dump_json())
         # Backfill recent events so a client that joins late sees the alarm state and last presses.
         blinded = rt.hub.blind_operator()
-        for ev in [e for e in rt.hub.recent_events
-                   if role.value != "operator" or operator_may_see(e, blinded)][-BACKFILL_EVENTS:]:
+        shown = (e if role.value != "operator" else operator_view(e, blinded) for e in rt.hub.recent_events)
+        for ev in [e for e in shown if e is not None][-BACKFILL_EVENTS:]:
             await ws.send_text(ev.model_dump_json())
         trial_status = getattr(ws.app.state, "trial_status", None)
         if trial_status is not None:  # the current trial banner, role-filtered

@@ -31,7 +31,7 @@ from backend.trials.scoring import SOURCE_TRUTH
 from backend.trials.report import clean_json, figures, render_html, session_record, session_rows
 from backend.trials.session import Session, SessionError, Trial, TrialTransitionError, config_hash
 from backend.trials.stats import summarize
-from backend.types import FeedbackMode
+from backend.types import FeedbackMode, RejectReason
 
 router = APIRouter(prefix="/api/trials", tags=["trials"])
 _ERR = {401: {"model": ErrorBody}, 403: {"model": ErrorBody}, 409: {"model": ErrorBody}, 422: {"model": ErrorBody}}
@@ -153,10 +153,11 @@ def current(m: TrialManager = Depends(get_trials), role: Role = Depends(require(
 @router.post("/next", response_model=TrialStatusMsg, responses=_ERR)
 async def next_trial(rt: Runtime = Depends(get_runtime), m: TrialManager = Depends(get_trials),
                      _: Role = Depends(require(Role.SUPERVISOR))) -> TrialStatusMsg:
-    """pending -> ready: the controller gets the condition's mode and alpha. On the simulated plant the
-    phantom is set from the condition too (kernel command `phantom`, answered by a PHANTOM event before
-    the trial is ready; refused with 409 while the tip is in the tissue); on hardware the supervisor
-    mounts it and confirms (POST /api/trials/confirm-phantom) before the start."""
+    """pending -> ready: the controller gets the condition's mode and alpha, and the loop the
+    condition's phantom (kernel command `phantom`). A simulated plant applies it (a PHANTOM event
+    before the trial is ready; refused with 409 while the tip is in the tissue); any other plant
+    answers NOT_SIMULATED, and the supervisor mounts the phantom and confirms it
+    (POST /api/trials/confirm-phantom) before the start."""
     s = _active(m)
     if s.current is not None:
         raise _conflict(TrialTransitionError(f"trial {s.current.index + 1} is {s.current.state.value}; "
@@ -165,14 +166,12 @@ async def next_trial(rt: Runtime = Depends(get_runtime), m: TrialManager = Depen
     if nxt is None:
         raise HTTPException(status.HTTP_409_CONFLICT, "every trial of this session is done or aborted")
     target = condition_settings(rt.settings, nxt.scheduled.condition)
-    simulated = rt.settings.plant == "sim"
-    if simulated:
-        cond = nxt.scheduled.condition
-        ev = await send_and_wait(rt, CMD_PHANTOM, cond.membrane_depth_m, cond.membrane_thickness_m,
-                                 role=Role.SUPERVISOR)
-        if ev.kind == "rejected":
-            hint = " (retract the needle out of the tissue first)" if ev.label == "INVALID_VALUE" else ""
-            raise HTTPException(status.HTTP_409_CONFLICT, f"simulated phantom refused: {ev.message}{hint}")
+    cond = nxt.scheduled.condition
+    ev = await send_and_wait(rt, CMD_PHANTOM, cond.membrane_depth_m, cond.membrane_thickness_m, role=Role.SUPERVISOR)
+    simulated = ev.kind == "phantom"
+    if ev.kind == "rejected" and ev.label != RejectReason.NOT_SIMULATED.name:
+        hint = " (retract the needle out of the tissue first)" if ev.label == RejectReason.INVALID_VALUE.name else ""
+        raise HTTPException(status.HTTP_409_CONFLICT, f"simulated phantom refused: {ev.message}{hint}")
     ev = await send_and_wait(rt, CMD_CONTROL, float(FeedbackMode.parse(target.controller.mode)),
                              target.controller.alpha)
     if ev.kind == "rejected":
