@@ -402,6 +402,9 @@ class LoopConfig:
     # Debug: the loop rewrites this JSON (wake-gap histograms, worst stalls) every second ("" = off).
     # It costs loop time: a few system calls per wake and a file write each second.
     trace_path: str = ""
+    # Start in the safe state with BACKEND_RESTARTED latched: set when a supervisor restarts a
+    # backend that crashed, so nothing moves until a person has looked and acknowledged.
+    start_latched: bool = False
 
     @property
     def dt_s(self) -> float:

@@ -93,6 +93,9 @@ class EventKind(IntEnum):
     REPLAY = 13  # replay pacing changed or the recording ended; code = ReplayStatus, value = speed
     OPERATOR = 14  # manual operator: intended hand velocity applied; value = velocity (m/s)
     PHANTOM = 15  # simulated phantom's membrane changed (trial condition); value = membrane depth (m)
+    # A non-latching warning's condition ended (WARNING_ALARMS); code = AlarmCode, value = its worst
+    # measure while active (BEHIND_REAL_TIME: the largest lag, s).
+    ALARM_CLEARED = 16
 
 
 class ReplayStatus(IntEnum):
@@ -118,6 +121,11 @@ class AlarmCode(IntEnum):
     VELOCITY_LIMIT = 9
     RECORDER_FAULT = 10  # disk full / I/O error while recording (raised by the API-side recorder)
     RECORDER_BEHIND = 11  # the recorder fell behind the sample ring (data at risk)
+    # A fixed-dt plant's loop ran late (the host stalled it); it catches up exactly, so this only
+    # warns (cleared by an ALARM_CLEARED event). A device-clocked plant latches LOOP_OVERRUN instead.
+    BEHIND_REAL_TIME = 12
+    # The backend was restarted after a crash: latched until a supervisor acknowledges.
+    BACKEND_RESTARTED = 13
 
 
 ALARM_PRIORITY = {  # 3 = high, 2 = medium, 1 = low
@@ -132,10 +140,14 @@ ALARM_PRIORITY = {  # 3 = high, 2 = medium, 1 = low
     AlarmCode.VELOCITY_LIMIT: 2,
     AlarmCode.RECORDER_FAULT: 3,
     AlarmCode.RECORDER_BEHIND: 2,
+    AlarmCode.BEHIND_REAL_TIME: 1,
+    AlarmCode.BACKEND_RESTARTED: 3,
 }
 
 # Alarms that report a limit acting on the command; they do not stop the device or latch.
 LIMIT_ALARMS = frozenset({AlarmCode.STROKE_LIMIT, AlarmCode.VELOCITY_LIMIT})
+# Warnings: raised as ALARM events but never latched (nothing to acknowledge, the device keeps running).
+WARNING_ALARMS = LIMIT_ALARMS | {AlarmCode.BEHIND_REAL_TIME}
 
 ALARM_MESSAGES = {
     AlarmCode.NONFINITE_READING: "sensor reading is NaN or infinite",
@@ -149,6 +161,9 @@ ALARM_MESSAGES = {
     AlarmCode.VELOCITY_LIMIT: "carriage velocity above the 10 mm/s limit",
     AlarmCode.RECORDER_FAULT: "recording failed (disk full or I/O error): insertion stopped, new trials refused",
     AlarmCode.RECORDER_BEHIND: "recorder fell behind the 5 kHz data: samples at risk",
+    AlarmCode.BEHIND_REAL_TIME: ("simulation fell behind real time (host stall): catching up exactly, "
+                                 "no sample lost; the display may skip"),
+    AlarmCode.BACKEND_RESTARTED: "the backend restarted after a crash: acknowledge to resume control",
 }
 
 
@@ -353,3 +368,4 @@ class LoopStats:
     # A sample at loop time t was due at epoch + t, so "now - (epoch + t)" bounds its latency.
     epoch_monotonic_s: float = 0.0
     epoch_wall_s: float = 0.0
+    pid: int = 0  # the loop process (0 = not started), for supervision and fault-injection tests

@@ -57,7 +57,8 @@ def start_console(tmp_path: Path, *extra: str) -> RunningConsole:
     )
     rc = RunningConsole(proc, f"http://127.0.0.1:{api_port}", f"http://127.0.0.1:{console_port}/",
                         env["NEEDLE_CONSOLE_OPERATOR_TOKEN"], env["NEEDLE_CONSOLE_TOKEN"], log_path, data_dir)
-    deadline = time.monotonic() + 60.0
+    # Start-up compiles or loads the kernels and imports scipy in two processes: slow on a busy host.
+    deadline = time.monotonic() + 180.0
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise RuntimeError(f"needle-console exited early ({proc.returncode}):\n{rc.log()}")

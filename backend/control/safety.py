@@ -295,6 +295,13 @@ class SafetySupervisor:
     def reset(self) -> None:
         safety_reset(self.s)
 
+    def forget_previous_reading(self) -> None:
+        """The next reading does not follow the last one (a replay seek): no staleness, link or
+        encoder-jump check against it. A latched alarm stays latched."""
+        self.s[SS_LAST_SEQ] = -1.0
+        self.s[SS_LAST_POS] = math.nan
+        self.s[SS_LAST_T] = math.nan
+
     # -- state and params, views of s and p ----------------------------------------------------
     state = view("s", SS_STATE, lambda x: _STATE_OF[int(x)])
     alarm = view("s", SS_LATCHED, lambda x: _CODE_OF[int(x)], "The latched alarm (NONE when NORMAL).")

@@ -7,6 +7,8 @@ and SAMPLE_DTYPE later replay without changes here. Offline replay
 (backend/recording/replay.py) and the live loop (`needle-console run --replay FILE`, paced
 by backend/runtime/pacing.py) use it; the copy per step touches Python floats from
 pre-converted lists, no numpy per sample. Past the last sample `step` raises ReplayEnd.
+`seek` moves playback to a recorded loop time (the live loop's CMD_REPLAY seek, which also
+resets the kernel's memory of the previous reading).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from backend.plant.base import CLOCK_FIXED_DT, PlantCapabilities
 from backend.types import Command, EventKind, Reading
 
 
@@ -29,6 +32,9 @@ class ReplayPlant:
     LOOP_STARTED event records it); the kernel resets its controller there.
     """
 
+    # A recording: stepped whenever the loop asks (fixed dt), no actuator, nothing to swap.
+    capabilities = PlantCapabilities(simulated=False, clock=CLOCK_FIXED_DT, recorded=True)
+
     def __init__(self, samples: np.ndarray, start_pos_m: float | None = None,
                  start_tip_depth_m: float | None = None) -> None:
         names = samples.dtype.names or ()
@@ -42,6 +48,8 @@ class ReplayPlant:
             float(first["pos_m"]) if first is not None else 0.0)
         self._start_depth_m = start_tip_depth_m if start_tip_depth_m is not None else (
             float(first["tip_depth_m"]) if first is not None and "tip_depth_m" in names else 0.0)
+        # Recorded loop time of each sample (s), for `seek`: the loop writes one row per dt, so it increases.
+        self._t_s = np.array(samples["t_s"], dtype=float) if "t_s" in names else np.arange(self.n_samples, dtype=float)
         self._i = 0
 
     @classmethod
@@ -73,6 +81,35 @@ class ReplayPlant:
         r.pos_m = self._start_pos_m
         r.tip_depth_m = self._start_depth_m
         return r
+
+    @property
+    def time_range_s(self) -> tuple[float, float]:
+        """Recorded loop time of the first and the last sample (s); (0, 0) for an empty recording."""
+        if self.n_samples == 0:
+            return 0.0, 0.0
+        return float(self._t_s[0]), float(self._t_s[-1])
+
+    def seek(self, t_s: float) -> float:
+        """Play on from the first sample recorded at loop time >= t_s (s, clamped to the recording).
+
+        `reading` becomes the sample before it (the start reading before the first one, as after
+        `reset`), so what the kernel last saw is where playback stands; the sequence number keeps
+        counting (the plant's own, never the recorded one). Returns that reading's loop time (s).
+        """
+        if not t_s == t_s:  # NaN
+            raise ValueError("seek time is NaN")
+        i = int(np.searchsorted(self._t_s, t_s, side="left"))
+        i = min(max(i, 0), max(self.n_samples - 1, 0))
+        r = self.reading
+        if i == 0:
+            seq, applied = r.seq, r.applied_force_n
+            self.reset()
+            r.seq, r.applied_force_n = seq, applied
+        else:
+            for slot, values in self._cols:
+                setattr(r, slot, values[i - 1])
+        self._i = i
+        return r.t_s
 
     def step(self, command: Command, dt_s: float) -> Reading:
         i = self._i

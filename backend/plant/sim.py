@@ -14,6 +14,7 @@ import numpy as np
 
 from backend.config import Settings
 from backend.plant import batch, device, noise, sensors, tissue
+from backend.plant.base import CLOCK_FIXED_DT, PlantCapabilities
 from backend.plant.operator import make_operator
 from backend.plant.presets import with_first_membrane
 from backend.types import N_RD, RD_DEPTH, RD_HAND, RD_SEQ, RD_T, Command, Reading, rd_to_reading
@@ -29,10 +30,11 @@ class SimPlant:
     copied from it on access.
     """
 
-    simulated = True
-
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
+        self.capabilities = PlantCapabilities(
+            simulated=True, clock=CLOCK_FIXED_DT, can_swap_phantom=True,
+            has_manual_operator=settings.operator.policy == "manual", has_ground_truth=True)
         dev = self.device = settings.device
         self.coaxial = dev.needle == "coaxial"
         self.tissue_cfg = settings.tissue

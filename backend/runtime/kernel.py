@@ -67,7 +67,8 @@ class Kernel:
         # Continue rings that already hold rows (a restart keeps sequence numbers increasing).
         self.kc = compiled.new_counters(samples.head, events.head)
         self._reading = plant.reset(seed=settings.loop.seed)
-        self._sim = getattr(plant, "simulated", False) and hasattr(plant, "operator_step")
+        self.caps = plant.capabilities
+        self._sim = self.caps.simulated  # the compiled simulator's arrays are the plant's
         self.rd = plant.rd if self._sim else reading_to_rd(self._reading, np.zeros(N_RD))
         self.ctrl.reset(self._reading.pos_m)
         self.kc[KC_PHASE] = self.detector.phase
@@ -85,6 +86,25 @@ class Kernel:
     @property
     def presses(self) -> int:
         return int(self.kc[KC_PRESSES])
+
+    def restart_at_plant_reading(self) -> None:
+        """Start the pipeline again at the plant's current reading, as at the loop start, when it
+        does not follow the previous one (a replay seek): the safety supervisor forgets the previous
+        reading (a latched alarm stays), the controller restarts at the new position with no
+        command, the phase tracker (from air; a PHASE event if that changes the phase) and the
+        friction estimator restart. Events from here on carry the new loop time and position;
+        sequence numbers keep counting."""
+        r = self._reading = self.plant.reading
+        reading_to_rd(r, self.rd)
+        self.safety.forget_previous_reading()
+        self.ctrl.reset(r.pos_m)
+        self.kc[KC_CMD] = 0.0
+        old_phase = self.phase
+        self.detector.reset()
+        self.estimator.reset()
+        self.kc[KC_PHASE] = self.detector.phase
+        if self.phase != old_phase:
+            self.emit(EventKind.PHASE, self.phase)
 
     @property
     def phase(self) -> int:
@@ -207,25 +227,23 @@ class Kernel:
             # The simulated person's hand, not the actuator: the safety supervisor still limits
             # what the motor does, whatever the hand intends.
             vel = float(value_a)
-            set_velocity = getattr(self.plant, "set_operator_velocity", None)
             if not (math.isfinite(vel) and abs(vel) <= 0.010):
                 self.emit(EventKind.REJECTED, RejectReason.INVALID_VALUE, 0.0, cmd_id)
                 return
             try:
-                if set_velocity is None:
-                    raise ValueError("plant has no operator")
-                set_velocity(vel)
+                if not self.caps.has_manual_operator:
+                    raise ValueError("plant has no manual operator")
+                self.plant.set_operator_velocity(vel)
             except ValueError:
                 self.emit(EventKind.REJECTED, RejectReason.NOT_MANUAL, 0.0, cmd_id)
                 return
             self.emit(EventKind.OPERATOR, 0, vel, cmd_id)
         elif kind == CMD_PHANTOM:
-            set_membrane = getattr(self.plant, "set_membrane", None)
-            if set_membrane is None:
+            if not self.caps.can_swap_phantom:
                 self.emit(EventKind.REJECTED, RejectReason.NOT_SIMULATED, 0.0, cmd_id)
                 return
             try:
-                set_membrane(float(value_a), float(value_b))
+                self.plant.set_membrane(float(value_a), float(value_b))
             except (ValueError, ConfigError):  # tip in tissue, or a depth/thickness the phantom cannot take
                 self.emit(EventKind.REJECTED, RejectReason.INVALID_VALUE, 0.0, cmd_id)
                 return

@@ -27,14 +27,16 @@ import numpy as np
 from backend.clock import MonotonicClock, wall_time_s
 from backend.config import LoopConfig, Settings
 from backend.plant import make_plant
-from backend.plant.replay import ReplayEnd, ReplayPlant
+from backend.plant.replay import ReplayEnd
 from backend.runtime.kernel import Kernel
-from backend.runtime.pacing import Pacer, PacingError, WakeTrace
+from backend.runtime.pacing import BehindTracker, Pacer, PacingError, WakeTrace
 from backend.runtime.priority import raise_priority
 from backend.runtime.ring import Ring, Stat, Telemetry
 from backend.types import (
     EVENT_DTYPE,
     SAMPLE_DTYPE,
+    ALARM_PRIORITY,
+    AlarmCode,
     EventKind,
     LoopStats,
     RejectReason,
@@ -42,8 +44,10 @@ from backend.types import (
 )
 
 CMD_STOP = "stop"
-# Replay runs only: value_a = speed (NaN = unchanged), value_b = 1 pause / 0 resume (NaN = unchanged).
-# Answered by a REPLAY event (code = ReplayStatus, value = speed); REJECTED for a bad speed.
+# Replay runs only: value_a = speed (NaN = unchanged), value_b = 1 pause / 0 resume (NaN = unchanged),
+# optional third value = seek to this recorded loop time (s, NaN = no seek; see _apply_replay).
+# Answered by a REPLAY event (code = ReplayStatus, value = speed, t_s = loop time after a seek);
+# REJECTED for a bad speed or seek time.
 CMD_REPLAY = "replay"
 # A replay is a display: it never owes more than this much wall time of steps (backend/runtime/pacing.py).
 REPLAY_MAX_BACKLOG_S = 0.05
@@ -148,6 +152,9 @@ def sleep_until(clock: MonotonicClock, deadline_s: float, spin_s: float, min_sle
 MIN_SLEEP_S = 0.00005
 TRACE_PERIOD_S = 1.0
 STATS_PERIOD_S = 0.1  # loop statistics published this often (s)
+HEARTBEAT_MAX_AGE_S = 1.0  # statistics older than this: the loop is not answering
+# A fixed-dt loop that was behind real time is back on time after this long without a late step (s).
+BEHIND_CLEAR_S = 0.5
 
 
 def _open_schedstat() -> int:
@@ -249,9 +256,16 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
     overrun_lag = settings.safety.overrun_lag_s
     wake_steps = max(1, int(round(cfg.wake_period_s / dt)))
     spin_s = cfg.spin_s if rt.spin else 0.0
-    # A replay feeds the kernel lag 0 (the recording's own timing is what it was, as offline
-    # replay does); its pacing lag still reaches the statistics.
-    replay = isinstance(plant, ReplayPlant)
+    # Who owns the clock decides what lateness means (backend/plant/base.py PlantCapabilities).
+    # A fixed-dt plant (simulator, replay) is stepped exactly whenever the loop gets to it, so a
+    # stall is caught up sample for sample: the kernel's safety check gets lag 0 and the loop
+    # warns BEHIND_REAL_TIME instead. A device-clocked plant missed real cycles: the kernel's
+    # safety check sees the lag and latches LOOP_OVERRUN. The statistics get the lag either way.
+    caps = plant.capabilities
+    replay = caps.recorded
+    safety_sees_lag = caps.overrun_is_fault
+    behind = BehindTracker(settings.safety.overrun_lag_s, settings.safety.overrun_streak_limit,
+                           max(1, int(round(BEHIND_CLEAR_S / dt))))
     ended = False
     parent = os.getppid()
     # Warm up before the clock starts: touch every ring page (no page faults mid-loop; no reader
@@ -276,6 +290,9 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
     stats[Stat.EPOCH_WALL_S] = wall_time_s() - (clock.now_s() - t0)
     stats[Stat.RUNNING] = 1.0
     kernel.emit(EventKind.LOOP_STARTED)
+    if cfg.start_latched:  # a restart after a crash: stop and wait for a person's acknowledgement
+        kernel.safety.trip(AlarmCode.BACKEND_RESTARTED)
+        kernel.emit(EventKind.ALARM, AlarmCode.BACKEND_RESTARTED, ALARM_PRIORITY[AlarmCode.BACKEND_RESTARTED])
     _publish_stats(stats, t0, kernel, 0, lags, costs, scratch, 0, 0, 0.0)
     ready.set()
     steps = 0
@@ -328,7 +345,7 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
                 ta = now_fn()
                 lag = pacer.lag_s(steps + 1, ta)
                 try:
-                    kernel.step(0.0 if replay else lag)
+                    kernel.step(lag if safety_sees_lag else 0.0)
                 except ReplayEnd:
                     # Hold the last sample (the ring's newest row) and say so; nothing more is due.
                     ended = True
@@ -347,6 +364,13 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
                     filled += 1
                 if lag > overrun_lag:
                     overruns += 1
+                if not (behind.idle and lag <= overrun_lag) and not safety_sees_lag:
+                    change = behind.step(lag)
+                    if change == BehindTracker.RAISED:
+                        kernel.emit(EventKind.ALARM, AlarmCode.BEHIND_REAL_TIME,
+                                    ALARM_PRIORITY[AlarmCode.BEHIND_REAL_TIME])
+                    elif change == BehindTracker.CLEARED:
+                        kernel.emit(EventKind.ALARM_CLEARED, AlarmCode.BEHIND_REAL_TIME, behind.worst_s)
                 if lag > lag_max:
                     lag_max = lag
             t_stepped = now_fn() if tracing else 0.0
@@ -381,14 +405,36 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
 
 
 def _apply_replay(kernel: Kernel, pacer: Pacer, cmd: tuple, now_s: float, steps: int, ended: bool) -> None:
-    """Speed and pause of a replay (CMD_REPLAY), answered by a REPLAY event with the resulting status."""
-    _, cmd_id, speed, pause = cmd
+    """Speed, seek and pause of a replay (CMD_REPLAY), answered by a REPLAY event with the resulting status.
+
+    A seek is the one place where the replay's kernel is told that the next reading does not follow
+    the last one: the plant jumps to the recorded loop time (clamped to the recording), and the
+    pipeline starts there as it did at the loop start (Kernel.restart_at_plant_reading; without it
+    the jump in loop time and position would trip STALE_READING / LINK_LOST / ENCODER_JUMP).
+    `ended` is the loop's flag: a seek moves the plant off the end, and then plays on (the
+    recording was playing when it ended).
+    """
+    _, cmd_id, speed, pause, *more = cmd
+    seek = more[0] if more else math.nan
+    plant = kernel.plant
+    # The loop's flag stays set after the end; a seek since then has moved the plant back.
+    ended = ended and plant.remaining == 0
+    if seek == seek and not (seek >= 0.0 and math.isfinite(seek)):
+        kernel.emit(EventKind.REJECTED, RejectReason.INVALID_VALUE, pacer.speed, cmd_id)
+        return
     try:
         if speed == speed:  # not NaN
             pacer.set_speed(speed, now_s)
     except PacingError:
         kernel.emit(EventKind.REJECTED, RejectReason.INVALID_VALUE, pacer.speed, cmd_id)
         return
+    if seek == seek:
+        plant.seek(seek)
+        kernel.restart_at_plant_reading()
+        if ended:
+            ended = False
+            if not (pause == pause and pause):
+                pacer.resume(now_s)
     if pause == pause and not ended:
         if pause:
             pacer.pause(now_s, steps)
@@ -416,7 +462,7 @@ class LoopProcess:
         )
         self._clock = MonotonicClock()
 
-    def start(self, timeout_s: float = 30.0) -> None:
+    def start(self, timeout_s: float = 90.0) -> None:  # imports and kernel loading, slow on a busy host
         self._proc.start()
         if not self._ready.wait(timeout_s):
             self.stop()
@@ -450,7 +496,18 @@ class LoopProcess:
             heartbeat_age_s=max(0.0, self._clock.now_s() - float(s[Stat.HEARTBEAT_WALL_S])),
             epoch_monotonic_s=float(s[Stat.STARTED_WALL_S]),
             epoch_wall_s=float(s[Stat.EPOCH_WALL_S]),
+            pid=self._proc.pid or 0,
         )
+
+    def status(self) -> tuple[bool, str, float]:
+        """(ok, why not, heartbeat age s): lost when the process is gone or has not published its
+        statistics for HEARTBEAT_MAX_AGE_S (it publishes every STATS_PERIOD_S)."""
+        age = self.stats().heartbeat_age_s
+        if not self._proc.is_alive():
+            return False, f"control loop process exited (exit code {self._proc.exitcode})", age
+        if age > HEARTBEAT_MAX_AGE_S:
+            return False, f"control loop not answering: no heartbeat for {age:.1f} s", age
+        return True, "", age
 
     def stop(self, timeout_s: float = 1.5) -> None:
         """Stop the loop (graceful, then terminate, then kill) and release the shared memory."""

@@ -218,3 +218,57 @@ class WakeTrace:
             "work_ms_max": {p: v * 1e3 for p, v in self.work_max_s.items()},
             "stalls": sorted(self.stalls, key=lambda e: e["at_s"]),
         }
+
+
+class BehindTracker:
+    """Whether a fixed-dt loop is behind real time: the warning a simulated or replayed plant
+    raises instead of a safety stop. Pure: fed one lag (s) per step.
+
+    Behind = `streak_limit` consecutive steps later than `late_s` (the same rule that latches
+    LOOP_OVERRUN on a device-clocked plant). Caught up = `clear_steps` consecutive steps on time
+    after that, so a host that stalls again and again raises one warning, not one per stall.
+    `step` answers RAISED, CLEARED or 0; `worst_s` is the largest lag of the episode.
+    """
+
+    RAISED = 1
+    CLEARED = -1
+    __slots__ = ("late_s", "streak_limit", "clear_steps", "behind", "idle", "worst_s", "_late", "_on_time")
+
+    def __init__(self, late_s: float, streak_limit: int, clear_steps: int) -> None:
+        if not (late_s > 0.0 and streak_limit >= 1 and clear_steps >= 1):
+            raise PacingError(f"BehindTracker needs late_s > 0 and counts >= 1, got {late_s!r}, "
+                              f"{streak_limit!r}, {clear_steps!r}")
+        self.late_s = late_s
+        self.streak_limit = streak_limit
+        self.clear_steps = clear_steps
+        self.behind = False
+        self.idle = True  # no late streak building and not behind: an on-time step changes nothing
+        self.worst_s = 0.0
+        self._late = 0
+        self._on_time = 0
+
+    def step(self, lag_s: float) -> int:
+        """One step's lag (s; NaN counts as late). Callers may skip on-time steps while `idle`."""
+        if not (lag_s <= self.late_s):
+            self._on_time = 0
+            self._late += 1
+            self.idle = False
+            lag = lag_s if lag_s == lag_s else math.inf
+            if lag > self.worst_s:
+                self.worst_s = lag
+            if not self.behind and self._late >= self.streak_limit:
+                self.behind = True
+                return self.RAISED
+            return 0
+        self._late = 0
+        if not self.behind:
+            self.idle = True
+            self.worst_s = 0.0  # a streak too short to warn is forgotten
+            return 0
+        self._on_time += 1
+        if self._on_time >= self.clear_steps:
+            self.behind = False
+            self.idle = True
+            self._on_time = 0
+            return self.CLEARED
+        return 0

@@ -138,9 +138,9 @@ def _events(rc) -> list:
 
 
 def _clear_earlier_alarm(rc) -> None:
-    """Precondition: no alarm latched by something before this test. On a loaded machine the
-    shared server's loop may latch a loop overrun (a stall of the VM, which the supervisor must
-    never ignore), possibly again right after it is acknowledged; acknowledge until it stays normal."""
+    """Precondition: no alarm latched by an earlier test on the shared server; acknowledge until it
+    stays normal. (A host stall no longer latches anything on the simulated plant: it only warns
+    BEHIND_REAL_TIME, tests/integration/test_behind_real_time.py.)"""
     deadline = time.monotonic() + 15.0
     while time.monotonic() < deadline:
         st = _state(rc)["safety"]["state"]
@@ -174,10 +174,7 @@ def test_estop_latches_until_acknowledged(running):
     r = httpx.post(running.api_url + "/api/reset", headers=sup, timeout=3.0)
     assert r.status_code == 200, r.text
     st = _state(running)["safety"]
-    if st["state"] != "normal":  # only a new alarm after the acknowledgement may latch it again
-        kinds = [e["kind"] for e in _events(running)]
-        assert st["alarm"] == "LOOP_OVERRUN" and "alarm" in kinds[len(kinds) - 1 - kinds[::-1].index("alarm_ack"):], st
-        return
+    assert st["state"] == "normal", st  # a fixed-dt plant latches no loop overrun, however busy the host
     r = httpx.post(running.api_url + "/api/reset", headers=sup, timeout=3.0)
     assert r.status_code == 409
     assert "nothing to acknowledge" in r.json()["detail"]

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from backend.runtime.pacing import TRACE_EDGES_MS, Pacer, PacingError, WakeTrace
+from backend.runtime.pacing import TRACE_EDGES_MS, BehindTracker, Pacer, PacingError, WakeTrace
 
 DT = 1.0 / 5000
 
@@ -202,3 +202,45 @@ def test_wake_trace_keeps_the_worst_stalls_only():
         t.wake(i + late_ms * 1e-3, float(i))
     assert sorted(x["ms"] for x in t.summary()["stalls"]) == [5, 7, 9]
     assert [x["at_s"] for x in t.summary()["stalls"]] == sorted(x["at_s"] for x in t.summary()["stalls"])
+
+
+# -- BehindTracker: the fixed-dt loop's warning instead of a safety stop ---------------------------
+
+def _feed(tr, lags):
+    return [tr.step(x) for x in lags]
+
+
+def test_behind_is_raised_after_the_streak_and_cleared_after_the_on_time_run():
+    tr = BehindTracker(late_s=0.002, streak_limit=3, clear_steps=4)
+    out = _feed(tr, [0.0, 0.005, 0.004])
+    assert out == [0, 0, 0] and not tr.behind
+    assert tr.step(0.003) == BehindTracker.RAISED and tr.behind
+    assert _feed(tr, [0.010, 0.0, 0.0, 0.0]) == [0, 0, 0, 0]  # the late step restarts the on-time count
+    assert tr.worst_s == pytest.approx(0.010)
+    assert tr.step(0.0) == BehindTracker.CLEARED and not tr.behind and tr.idle
+
+
+def test_a_streak_shorter_than_the_limit_is_forgotten():
+    tr = BehindTracker(late_s=0.002, streak_limit=3, clear_steps=1)
+    assert _feed(tr, [0.009, 0.009, 0.0, 0.009, 0.009, 0.0]) == [0] * 6
+    assert not tr.behind and tr.idle and tr.worst_s == 0.0
+
+
+def test_nan_lag_counts_as_late():
+    tr = BehindTracker(late_s=0.002, streak_limit=2, clear_steps=1)
+    assert _feed(tr, [math.nan, math.nan]) == [0, BehindTracker.RAISED]
+    assert tr.worst_s == math.inf
+
+
+@given(st.lists(st.floats(min_value=0.0, max_value=0.05), max_size=300))
+def test_raised_and_cleared_alternate(lags):
+    tr = BehindTracker(late_s=0.002, streak_limit=5, clear_steps=7)
+    changes = [c for c in _feed(tr, lags) if c]
+    assert all(a != b for a, b in zip(changes, changes[1:]))
+    assert not changes or changes[0] == BehindTracker.RAISED
+    assert tr.behind == (bool(changes) and changes[-1] == BehindTracker.RAISED)
+
+
+def test_behind_tracker_rejects_bad_bounds():
+    with pytest.raises(PacingError):
+        BehindTracker(late_s=0.0, streak_limit=1, clear_steps=1)
