@@ -19,15 +19,22 @@ import json
 import os
 import re
 import struct
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Callable
 
+import lz4.frame
 import numpy as np
+import zstandard
+from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
-from mcap.records import Chunk, Footer, Message, Metadata, Schema, Channel
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, Message, Metadata, MetadataIndex, Schema, Statistics,
+    SummaryOffset,
+)
 from mcap.stream_reader import StreamReader, breakup_chunk
-from mcap.writer import CompressionType, Writer
 
 from backend import __version__
 
@@ -54,7 +61,8 @@ _FIELD_RE = re.compile(r"^([a-z0-9]+)(?:\[(\d+)\])?\s+([A-Za-z_][A-Za-z0-9_]*)$"
 # a kill loses at most the chunk in progress (issue 8: 1 MiB chunks lost up to 2.4 s of 5 kHz data).
 CHUNK_BYTES = 16 * 1024
 
-_COMPRESSION = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
+_COMPRESSORS = {"lz4": lz4.frame.compress, "zstd": zstandard.compress, "none": bytes}
+_INDEX_ENTRY = np.dtype([("log_time", "<u8"), ("offset", "<u8")])  # one (time, offset) pair of a message index
 
 
 class RecordingFormatError(ValueError):
@@ -106,21 +114,53 @@ class RecordingWriter:
     `write(topic, rows)` buffers rows in the current chunk; `flush()` ends the chunk and hands
     it to the OS (what a kill -9 keeps); `fsync()` asks the disk to keep it (power loss);
     `close()` writes the summary. Any OSError from the file propagates to the caller.
+
+    The records are those of mcap's own Writer (chunked, compressed, message indexes, summary
+    with statistics and chunk/metadata indexes, CRCs), except that schemas and channels sit
+    before the first chunk rather than inside it, so even a file killed before its first flush
+    names its channels. Why not mcap's Writer: it encodes, indexes and counts each message in
+    Python (~14 µs per row, 7 % of a core at 5 kHz plus ~150 µs per flush; benchmarks/stack_cpu.py);
+    here a whole batch of rows becomes its message records and index in a few numpy operations.
     """
 
     def __init__(self, path: str | Path, dtypes: dict[str, np.dtype], metadata: dict[str, str], *,
                  compression: str = "lz4", opener: Callable[[Path], IO[bytes]] | None = None) -> None:
+        if compression not in _COMPRESSORS:
+            raise ValueError(f"compression must be one of {', '.join(_COMPRESSORS)}, got {compression!r}")
         self.path = Path(path)
         self._fh = opener(self.path) if opener is not None else open(self.path, "xb")
-        self._w = Writer(self._fh, chunk_size=CHUNK_BYTES, compression=_COMPRESSION[compression])
-        self._w.start(profile=PROFILE, library=LIBRARY)
+        self._compression = "" if compression == "none" else compression
+        self._compress = _COMPRESSORS[compression]
+        self._pos = 0  # bytes handed to the file: the offsets the summary points at
         self._dtypes = dict(dtypes)
-        self._channels: dict[str, int] = {}
-        for topic, dt in self._dtypes.items():
-            sid = self._w.register_schema(SCHEMA_NAMES.get(topic, "needle_console" + topic.replace("/", "_")),
-                                          "ros1msg", ros1_schema(dt).encode())
-            self._channels[topic] = self._w.register_channel(topic, "ros1", sid)
-        self._w.add_metadata(METADATA_NAME, metadata)
+        self._schemas: list[Schema] = []
+        self._channels: dict[str, Channel] = {}
+        self._records: dict[str, np.dtype] = {}  # topic -> dtype of one message record of its rows
+        b = RecordBuilder()
+        Header(profile=PROFILE, library=LIBRARY).write(b)
+        for i, (topic, dt) in enumerate(self._dtypes.items(), start=1):
+            schema = Schema(id=i, name=SCHEMA_NAMES.get(topic, "needle_console" + topic.replace("/", "_")),
+                            encoding="ros1msg", data=ros1_schema(dt).encode())
+            channel = Channel(id=i, topic=topic, message_encoding="ros1", schema_id=i, metadata={})
+            schema.write(b)
+            channel.write(b)
+            self._schemas.append(schema)
+            self._channels[topic] = channel
+            self._records[topic] = np.dtype([("opcode", "u1"), ("length", "<u8"), ("channel_id", "<u2"),
+                                             ("sequence", "<u4"), ("log_time", "<u8"), ("publish_time", "<u8"),
+                                             ("data", "V%d" % dt.itemsize)])
+        self._emit(_MAGIC + b.end())
+        Metadata(name=METADATA_NAME, metadata=dict(metadata)).write(b)
+        record = b.end()
+        self._metadata_index = MetadataIndex(offset=self._pos, length=len(record), name=METADATA_NAME)
+        self._emit(record)
+        self._pending: list[tuple[int, np.ndarray]] = []  # (channel id, message records) of the open chunk
+        self._pending_bytes = 0
+        # Per written chunk: (start time, end time, offset, length, message index offsets, their length,
+        # compressed size, uncompressed size), as the summary's ChunkIndex records want them.
+        self._chunks: list[tuple] = []
+        self._counts: dict[int, int] = {}  # channel id -> messages written
+        self._t_range: tuple[int, int] | None = None  # (first, last) log time ns over the file
         self.rows_written = {t: 0 for t in self._dtypes}
         self.closed = False
         self.flush()
@@ -133,19 +173,80 @@ class RecordingWriter:
         dt = self._dtypes[topic]
         if rows.dtype != dt:
             raise ValueError(f"{topic}: rows have dtype {rows.dtype}, channel has {dt}")
-        cid = self._channels[topic]
-        size = dt.itemsize
-        blob = rows.tobytes()
-        times = np.rint(rows["t_s"] * 1e9).astype(np.int64).tolist()
-        seqs = (rows["seq"] & 0xFFFFFFFF).tolist()  # MCAP message sequence is uint32
-        add = self._w.add_message
-        for i in range(n):
-            t = times[i]
-            add(cid, t, blob[i * size:(i + 1) * size], t, seqs[i])
+        t_ns = np.rint(rows["t_s"] * 1e9).astype(np.int64)
+        if t_ns.min() < 0:
+            raise ValueError(f"{topic}: negative loop time in rows")
+        recs = np.empty(n, self._records[topic])
+        recs[["opcode", "length", "channel_id"]] = (Opcode.MESSAGE, recs.dtype.itemsize - 9,  # length: after opcode+length
+                                                    self._channels[topic].id)
+        recs["sequence"] = rows["seq"] & 0xFFFFFFFF  # MCAP message sequence is uint32
+        recs["log_time"] = t_ns
+        recs["publish_time"] = t_ns
+        recs["data"] = np.ascontiguousarray(rows).view(np.dtype((np.void, dt.itemsize)))
+        size = recs.dtype.itemsize
+        cid = self._channels[topic].id
+        i = 0
+        while i < n:
+            # As mcap's Writer: a chunk ends at the first message that takes it past CHUNK_BYTES.
+            take = min(n - i, max(0, CHUNK_BYTES - self._pending_bytes) // size + 1)
+            self._pending.append((cid, recs[i:i + take] if take < n else recs))
+            self._pending_bytes += take * size
+            i += take
+            if self._pending_bytes > CHUNK_BYTES:
+                self._end_chunk()
         self.rows_written[topic] += n
 
+    def _emit(self, data: bytes) -> None:
+        self._fh.write(data)
+        self._pos += len(data)
+
+    def _end_chunk(self) -> None:
+        """Write the open chunk (if it holds a message) and its message indexes as one write.
+
+        Runs every flush (200 times a second in the recorder), so it keeps to a few numpy and
+        struct calls per channel; the chunk index entries become records only at close."""
+        if not self._pending:
+            return
+        pending, self._pending, self._pending_bytes = self._pending, [], 0
+        data = pending[0][1].tobytes() if len(pending) == 1 else b"".join(r.tobytes() for _, r in pending)
+        index: dict[int, list[np.ndarray]] = {}
+        offset = 0
+        t0 = t1 = None
+        for cid, r in pending:
+            n = len(r)
+            entries = np.empty(n, _INDEX_ENTRY)
+            times = r["log_time"]
+            entries["log_time"] = times
+            entries["offset"] = np.arange(offset, offset + n * r.dtype.itemsize, r.dtype.itemsize, dtype=np.uint64)
+            index.setdefault(cid, []).append(entries)
+            offset += r.nbytes
+            lo, hi = int(times.min()), int(times.max())
+            t0 = lo if t0 is None or lo < t0 else t0
+            t1 = hi if t1 is None or hi > t1 else t1
+            self._counts[cid] = self._counts.get(cid, 0) + n
+        compressed = self._compress(data)
+        comp = self._compression.encode()
+        # Chunk record: start/end time, uncompressed size and CRC, compression, the records.
+        head = struct.pack("<BQQQQII", Opcode.CHUNK, 8 + 8 + 8 + 4 + 4 + len(comp) + 8 + len(compressed), t0, t1,
+                           len(data), zlib.crc32(data), len(comp))
+        chunk_len = len(head) + len(comp) + 8 + len(compressed)
+        start = self._pos
+        parts = [head, comp, struct.pack("<Q", len(compressed)), compressed]
+        offsets = {}
+        at = start + chunk_len
+        for cid, arrays in index.items():
+            entries = arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
+            offsets[cid] = at
+            parts.append(struct.pack("<BQHI", Opcode.MESSAGE_INDEX, 6 + entries.nbytes, cid, entries.nbytes))
+            parts.append(entries.tobytes())
+            at += 15 + entries.nbytes
+        self._emit(b"".join(parts))
+        self._chunks.append((t0, t1, start, chunk_len, offsets, at - start - chunk_len, len(compressed), len(data)))
+        self._t_range = (t0, t1) if self._t_range is None else (min(self._t_range[0], t0), max(self._t_range[1], t1))
+
     def flush(self) -> None:
-        self._w.flush()
+        self._end_chunk()
+        self._fh.flush()
 
     def lock(self) -> None:
         """Hold an exclusive flock while writing: recovery skips files whose writer is alive."""
@@ -161,13 +262,49 @@ class RecordingWriter:
         self._fh.flush()
         os.fsync(self._fh.fileno())
 
+    def _finish(self) -> None:
+        """The open chunk, then DataEnd, the summary (schemas, channels, statistics, chunk and
+        metadata indexes, each group listed in a summary offset), the footer and the magic."""
+        self._end_chunk()
+        b = RecordBuilder()
+        DataEnd(data_section_crc=0).write(b)
+        self._emit(b.end())
+        summary_start = self._pos
+        t0, t1 = self._t_range or (0, 0)
+        stats = Statistics(message_count=sum(self._counts.values()), schema_count=len(self._schemas),
+                           channel_count=len(self._channels), attachment_count=0, metadata_count=1,
+                           chunk_count=len(self._chunks), message_start_time=t0, message_end_time=t1,
+                           channel_message_counts=dict(self._counts))
+        chunk_indexes = [ChunkIndex(message_start_time=c0, message_end_time=c1, chunk_start_offset=at,
+                                    chunk_length=length, message_index_offsets=offsets, message_index_length=mi_len,
+                                    compression=self._compression, compressed_size=csize, uncompressed_size=usize)
+                         for c0, c1, at, length, offsets, mi_len, csize, usize in self._chunks]
+        groups = ((Opcode.SCHEMA, self._schemas), (Opcode.CHANNEL, list(self._channels.values())),
+                  (Opcode.STATISTICS, [stats]), (Opcode.CHUNK_INDEX, chunk_indexes),
+                  (Opcode.METADATA_INDEX, [self._metadata_index]))
+        offsets = []
+        for opcode, records in groups:
+            if not records:
+                continue
+            at = b.count
+            for r in records:
+                r.write(b)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + at, group_length=b.count - at))
+        offset_start = summary_start + b.count
+        for o in offsets:
+            o.write(b)
+        summary = b.end()
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offset_start), zlib.crc32(summary))
+        Footer(summary_start=summary_start, summary_offset_start=offset_start, summary_crc=crc).write(b)
+        self._emit(summary + b.end() + _MAGIC)
+
     def close(self) -> None:
         """Write the summary and close (idempotent). The file handle is closed even on error."""
         if self.closed:
             return
         self.closed = True
         try:
-            self._w.finish()
+            self._finish()
             self.fsync()
         finally:
             self._fh.close()

@@ -35,6 +35,7 @@ see the C_* indices. The process exits when its parent dies (after finishing its
 from __future__ import annotations
 
 import os
+import select
 import signal
 import sys
 import threading
@@ -318,6 +319,13 @@ def writer_main(settings: Settings, shm_name: str, capacities: tuple[int, int], 
 
 def _serve(core: RingWriter, conn, parent: int, period_s: float) -> None:
     clock = MonotonicClock()
+    # One poll object for the whole run: Connection.poll builds a selector per call (~8 µs, twice
+    # per 5 ms cycle). POLLHUP (the API gone) also reads as ready; recv then raises EOFError.
+    waiter = select.poll()
+    waiter.register(conn.fileno(), select.POLLIN)
+
+    def ready(timeout_s: float) -> bool:
+        return bool(waiter.poll(timeout_s * 1e3))
     told_fault = False
     told_episodes = 0
     told_behind = False
@@ -325,7 +333,7 @@ def _serve(core: RingWriter, conn, parent: int, period_s: float) -> None:
     while True:
         try:
             # The wait for requests is the pacing sleep: a request is answered at once.
-            while conn.poll(period_s if core.fault else 0):
+            while ready(period_s if core.fault else 0.0):
                 msg = conn.recv()
                 if msg[0] == "stop":
                     conn.send(("ok", msg[1], core.close_all()))
@@ -355,7 +363,7 @@ def _serve(core: RingWriter, conn, parent: int, period_s: float) -> None:
                 return
             next_parent_check = now + 0.2
         try:
-            if conn.poll(period_s):
+            if ready(period_s):
                 continue
         except (EOFError, OSError):
             core.close_all()

@@ -133,3 +133,44 @@ def test_foreign_and_corrupt_files_give_one_clear_error(tmp_path):
     (tmp_path / "head.mcap").write_bytes(bytes(blob[:40]))
     with pytest.raises(RecordingFormatError, match="corrupt or empty"):
         read_recording(tmp_path / "head.mcap")
+
+
+def test_chunk_and_message_indexes_find_every_message_by_time(tmp_path):
+    """The summary's chunk indexes and each chunk's message indexes (written from whole batches of
+    rows, not per message) are what mcap's indexed reader uses: a time window returns exactly
+    the rows in it, across chunks cut at CHUNK_BYTES and with both channels in one chunk."""
+    from backend.recording.mcap_io import CHUNK_BYTES, EVENTS_TOPIC, RecordingWriter
+
+    rows = _rows(3000)
+    events = _rows(4, EVENT_DTYPE)
+    events["t_s"] = [0.05, 0.2, 0.35, 0.5]
+    w = RecordingWriter(tmp_path / "i.mcap", {SAMPLES_TOPIC: SAMPLE_DTYPE, EVENTS_TOPIC: EVENT_DTYPE}, {"k": "v"})
+    w.write(SAMPLES_TOPIC, rows[:2000])  # one batch bigger than a chunk: cut into several
+    w.flush()
+    for i in range(2000, 3000, 25):  # the recorder's 5 ms flushes: events and samples in one chunk
+        if i % 500 == 0:
+            w.write(EVENTS_TOPIC, events[(i - 2000) // 500 + 1:(i - 2000) // 500 + 2])
+        w.write(SAMPLES_TOPIC, rows[i:i + 25])
+        w.flush()
+    w.write(EVENTS_TOPIC, events[:1])
+    w.close()
+    record = SAMPLE_DTYPE.itemsize + 31
+    with open(tmp_path / "i.mcap", "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        st = summary.statistics
+        assert st.message_count == 3003 and st.chunk_count == len(summary.chunk_indexes)
+        assert st.message_start_time == 200_000 and st.message_end_time == 600_000_000  # rows[0] .. rows[-1]
+        per_chunk = CHUNK_BYTES // record + 1  # a chunk ends at the message that takes it past CHUNK_BYTES
+        assert st.chunk_count == -(-2000 // per_chunk) + 40 + 1
+        topics = {c.topic: c.id for c in summary.channels.values()}
+        assert st.channel_message_counts == {topics[SAMPLES_TOPIC]: 3000, topics[EVENTS_TOPIC]: 3}
+        assert all(ci.message_index_length > 0 for ci in summary.chunk_indexes)
+        got = [(ch.topic, m.sequence, m.data) for _, ch, m in
+               reader.iter_messages(start_time=int(0.1e9), end_time=int(0.42e9), log_time_order=True)]
+    want_samples = [r for r in rows if 0.1 <= r["t_s"] < 0.42]
+    assert [g for g in got if g[0] == SAMPLES_TOPIC] == [(SAMPLES_TOPIC, int(r["seq"]), r.tobytes())
+                                                         for r in want_samples]
+    assert [g[1] for g in got if g[0] == EVENTS_TOPIC] == [2, 3]
+    data = read_recording(tmp_path / "i.mcap")
+    assert not data.truncated and data.samples.tobytes() == rows.tobytes() and len(data.events) == 3
