@@ -53,33 +53,44 @@ def _client_host(host: str) -> str:
     return "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
 
 
-def _serve(settings: Settings, on_started=None) -> None:
-    """Serve the API (and, through its lifespan, the loop process) until SIGINT/SIGTERM."""
+# Exit code of `needle-console backend` when its control loop died: its supervisor restarts it.
+EXIT_LOOP_LOST = 75  # EX_TEMPFAIL; uvicorn itself exits 3 when the app fails to start
+
+
+def _serve(settings: Settings, on_started=None, watch_parent: bool = False) -> int:
+    """Serve the API (and, through its lifespan, the loop process) until SIGINT/SIGTERM, the
+    parent's death (`watch_parent`) or the loop's death. Returns 0, or EXIT_LOOP_LOST."""
     import uvicorn
 
     from backend.api.app import create_app
 
-    config = uvicorn.Config(create_app(settings), host=settings.api.host, port=settings.api.api_port,
-                            log_level="warning", timeout_graceful_shutdown=1, ws_ping_interval=None)
+    lost: list[str] = []
+
+    def on_loop_lost(reason: str) -> None:
+        lost.append(reason)
+        server.should_exit = True
+
+    config = uvicorn.Config(create_app(settings, on_loop_lost=on_loop_lost), host=settings.api.host,
+                            port=settings.api.api_port, log_level="warning", timeout_graceful_shutdown=1,
+                            ws_ping_interval=None)
     server = uvicorn.Server(config)
-    if on_started is not None:
-        def watch() -> None:
-            while not server.started and not server.should_exit:
-                time.sleep(0.05)
-            if server.started:
-                on_started()
-        threading.Thread(target=watch, daemon=True, name="startup-watch").start()
+    parent = os.getppid()
+
+    def watch() -> None:
+        while not server.started and not server.should_exit:
+            time.sleep(0.05)
+        if server.started and on_started is not None:
+            on_started()
+        while watch_parent and not server.should_exit:
+            if os.getppid() != parent:
+                server.should_exit = True  # the supervisor is gone: never leave an orphan serving
+            time.sleep(0.2)
+
+    threading.Thread(target=watch, daemon=True, name="startup-watch").start()
     server.run()
     if not server.started:
         raise SystemExit(f"needle-console: could not serve the API on {settings.api.host}:{settings.api.api_port}")
-
-
-def _console_cmd(settings: Settings) -> tuple[list[str], dict[str, str]]:
-    api = f"http://{_client_host(settings.api.host)}:{settings.api.api_port}"
-    cmd = [sys.executable, "-m", "console", "--api-url", api, "--host", settings.api.host,
-           "--port", str(settings.api.console_port)]
-    env = dict(os.environ, NEEDLE_CONSOLE_CLIENT_TOKEN=settings.api.operator_token)
-    return cmd, env
+    return EXIT_LOOP_LOST if lost else 0
 
 
 def _print_urls(settings: Settings, with_console: bool) -> None:
@@ -94,6 +105,7 @@ def _print_urls(settings: Settings, with_console: bool) -> None:
         f"  API docs    http://{h}:{a.api_port}/docs",
         f"  status page http://{h}:{a.api_port}/?token={a.operator_token}",
         f"  supervisor  http://{h}:{a.api_port}/supervisor.html?token={a.supervisor_token}",
+        f"  press page  http://{h}:{a.api_port}/press.html?token={a.operator_token}  (keyboard / foot pedal)",
         f"  operator token    {a.operator_token}",
         f"  supervisor token  {a.supervisor_token}",
         "  Ctrl-C stops everything.",
@@ -104,25 +116,138 @@ def _print_urls(settings: Settings, with_console: bool) -> None:
 
 def cmd_backend(args: argparse.Namespace) -> int:
     settings = _settings(args)
-    _serve(settings, on_started=lambda: _print_urls(settings, with_console=False))
-    return 0
+    if args.restarted:
+        settings = settings.replace(loop=dataclasses.replace(settings.loop, start_latched=True))
+    banner = None if args.supervised else (lambda: _print_urls(settings, with_console=False))
+    return _serve(settings, on_started=banner, watch_parent=args.supervised)
+
+
+# `run` restarts a child that died: at most this many times within RESTART_WINDOW_S, then gives up.
+MAX_RESTARTS = 5
+RESTART_WINDOW_S = 60.0
+RESTART_DELAY_S = 1.0
+
+
+def _child_env(settings: Settings, *, console: bool) -> dict[str, str]:
+    """A child's environment: the backend gets both tokens (the ones this run chose, so a restart
+    keeps them), the console only the operator token it presses with."""
+    env = {k: v for k, v in os.environ.items() if k not in ("NEEDLE_CONSOLE_TOKEN", "NEEDLE_CONSOLE_OPERATOR_TOKEN",
+                                                              "NEEDLE_CONSOLE_CLIENT_TOKEN")}
+    if console:
+        env["NEEDLE_CONSOLE_CLIENT_TOKEN"] = settings.api.operator_token
+    else:
+        env["NEEDLE_CONSOLE_TOKEN"] = settings.api.supervisor_token
+        env["NEEDLE_CONSOLE_OPERATOR_TOKEN"] = settings.api.operator_token
+    return env
+
+
+def _backend_cmd(args: argparse.Namespace, restarted: bool) -> list[str]:
+    cmd = [sys.executable, "-m", "backend.cli", "backend", "--supervised"]
+    for flag, value in (("--host", args.host), ("--api-port", args.api_port), ("--console-port", args.console_port),
+                        ("--preset", args.preset), ("--tissue", args.tissue), ("--operator", args.operator),
+                        ("--replay", args.replay)):
+        if value is not None:
+            cmd += [flag, str(value)]
+    return cmd + (["--restarted"] if restarted else [])
+
+
+def _console_cmd(settings: Settings) -> list[str]:
+    api = f"http://{_client_host(settings.api.host)}:{settings.api.api_port}"
+    return [sys.executable, "-m", "console", "--api-url", api, "--host", settings.api.host,
+            "--port", str(settings.api.console_port)]
+
+
+def _wait_healthy(settings: Settings, proc: subprocess.Popen, timeout_s: float = 120.0) -> bool:
+    import httpx
+
+    url = f"http://{_client_host(settings.api.host)}:{settings.api.api_port}/api/health"
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            if httpx.get(url, timeout=1.0).status_code == 200:
+                return True
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.1)
+    return False
+
+
+def _stop_children(children: list[subprocess.Popen], interrupted: bool, timeout_s: float = 4.0) -> None:
+    """Stop the children: after Ctrl-C (which reached them too, as the terminal's process group)
+    give them a moment to stop by themselves; otherwise, or if they linger, SIGTERM; then kill."""
+    if interrupted:
+        deadline = time.monotonic() + timeout_s / 2
+        for c in children:
+            try:
+                c.wait(max(0.05, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+    for c in children:
+        if c.poll() is None:
+            c.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + timeout_s
+    for c in children:
+        try:
+            c.wait(max(0.05, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            c.kill()
+            c.wait()
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    """Supervise the backend (loop + API) and the console as two child processes.
+
+    The console (the viser server the browser is connected to) outlives a backend crash: it
+    shows "backend lost" and reconnects by itself when the restarted backend answers. A
+    restarted backend starts with BACKEND_RESTARTED latched (nothing moves until a supervisor
+    acknowledges). A child that keeps dying is given up after MAX_RESTARTS in RESTART_WINDOW_S.
+    """
     settings = _settings(args)
-    cmd, env = _console_cmd(settings)
+    stopping = threading.Event()
+
+    def _term(*_):
+        stopping.set()
+
+    signal.signal(signal.SIGTERM, _term)
+    start = {
+        "backend": lambda restarted: subprocess.Popen(_backend_cmd(args, restarted),
+                                                      env=_child_env(settings, console=False)),
+        "console": lambda restarted: subprocess.Popen(_console_cmd(settings), env=_child_env(settings, console=True)),
+    }
     # The console retries until the API answers, so it may start first.
-    console = subprocess.Popen(cmd, env=env)
+    children = {name: start[name](False) for name in ("console", "backend")}
+    restarts: list[float] = []
+    interrupted = False
     try:
-        _serve(settings, on_started=lambda: _print_urls(settings, with_console=True))
+        if _wait_healthy(settings, children["backend"]):
+            _print_urls(settings, with_console=True)
+        while not stopping.wait(0.1):
+            for name, proc in list(children.items()):
+                rc = proc.poll()
+                if rc is None:
+                    continue
+                if name == "backend" and rc in (0, 1, 2):
+                    # Its own decision (a configuration error, a port taken, a clean stop): not a crash.
+                    if rc:
+                        print(f"needle-console: the backend exited with code {rc}; stopping", file=sys.stderr,
+                              flush=True)
+                    return rc
+                now = time.monotonic()
+                restarts = [t for t in restarts if now - t < RESTART_WINDOW_S] + [now]
+                if len(restarts) > MAX_RESTARTS:
+                    print(f"needle-console: the {name} keeps exiting ({len(restarts)} times in "
+                          f"{RESTART_WINDOW_S:.0f} s); giving up", file=sys.stderr, flush=True)
+                    return 1
+                what = "its control loop died" if rc == EXIT_LOOP_LOST else f"it exited with code {rc}"
+                print(f"needle-console: the {name} stopped ({what}); restarting it in {RESTART_DELAY_S:.0f} s"
+                      + (" with BACKEND_RESTARTED latched" if name == "backend" else ""), file=sys.stderr, flush=True)
+                if stopping.wait(RESTART_DELAY_S):
+                    break
+                children[name] = start[name](True)
+    except KeyboardInterrupt:
+        interrupted = True  # Ctrl-C reached every child of the terminal's process group too
     finally:
-        if console.poll() is None:
-            console.send_signal(signal.SIGTERM)
-            try:
-                console.wait(1.0)
-            except subprocess.TimeoutExpired:
-                console.kill()
-                console.wait()
+        _stop_children(list(children.values()), interrupted)
     return 0
 
 
@@ -165,6 +290,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("backend", help="loop process + API only")
     _add_net_args(p)
     _add_plant_args(p)
+    # Set by `run` for the backend it supervises: no URL banner (run prints it), exit with the
+    # parent, and (after a crash) start with BACKEND_RESTARTED latched.
+    p.add_argument("--supervised", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--restarted", action="store_true", help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_backend)
     p = sub.add_parser("console", help="the viser console, a client of a running backend")
     _add_net_args(p)

@@ -50,11 +50,18 @@ async def _store_error(_: Request, exc: StoreError) -> JSONResponse:
     return JSONResponse({"detail": f"not recorded: {exc}"}, status_code=503)
 
 
+LOST_GRACE_S = 0.5  # between telling the streams that the loop died and acting on it
+
 DEFAULT_STATIC = Path(__file__).resolve().parents[2] / "static"
 
 
-def create_app(settings: Settings) -> FastAPI:
-    """The app starts the loop process in its lifespan and stops it (within ~2 s) at shutdown."""
+def create_app(settings: Settings, on_loop_lost=None) -> FastAPI:
+    """The app starts the loop process in its lifespan and stops it (within ~2 s) at shutdown.
+
+    `on_loop_lost(reason)` is called once, from the event loop, when the loop process has died:
+    every stream has been told by then (LinkMsg), and the server that passed it decides what
+    follows (`needle-console backend` exits so its supervisor restarts it).
+    """
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -92,13 +99,23 @@ def create_app(settings: Settings) -> FastAPI:
         hub.blind_operator = lambda: app.state.trials.blinded
         hub.sample_sinks.append(app.state.trials.on_samples)
         app.state.trial_status = lambda role: trials.status_msg(app.state.trials, role)
+        hub.loop_status = loop.status
+
+        def lost(reason: str) -> None:
+            print(f"needle-console: backend lost: {reason}", file=sys.stderr, flush=True)
+            if on_loop_lost is not None and not loop.alive:
+                # A beat later, so the streams carry the lost message before anything closes.
+                asyncio.get_running_loop().call_later(LOST_GRACE_S, on_loop_lost, reason)
+
         pump = asyncio.create_task(hub.run(), name="telemetry-pump")
+        link = asyncio.create_task(hub.run_link(lost), name="link-heartbeat")
         try:
             yield
         finally:
-            pump.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await pump
+            for task in (link, pump):
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
             app.state.runtime = None
             if recorder is not None:
                 recorder.stop()  # before the loop releases the shared memory it reads

@@ -32,6 +32,8 @@ class SafetyModel(_Model):
     state: Literal["normal", "stopping", "safe"]
     alarm: str | None = Field(None, description="active alarm code name, None when normal")
     alarm_message: str | None = None
+    warnings: list[str] = Field(default_factory=list,
+                                description="warnings raised and not yet cleared (e.g. BEHIND_REAL_TIME); never latched")
 
 
 class SampleView(_Model):
@@ -87,6 +89,8 @@ class EventMsg(_Model):
     tip_depth_m: float | None = Field(description="tip depth (m); null for a blinded operator during a trial session")
     value: float = Field(description="kind-specific: alpha, alarm priority, press id, detector confidence (0-1)")
     priority: Literal["high", "medium", "low"] | None = None
+    warning: bool = Field(False, description="an alarm that does not latch: nothing to acknowledge, the device "
+                                             "keeps running (limit acting, behind real time); alarm_cleared ends it")
     message: str = ""
     cmd_id: int = 0
 
@@ -116,14 +120,31 @@ class ReplayState(_Model):
     file: str = Field(description="the recording being replayed")
     status: Literal["playing", "paused", "ended"]
     speed: float = Field(description="loop seconds per wall second")
-    loop_time_s: float = Field(description="recorded loop time of the newest replayed sample")
+    loop_time_s: float = Field(description="recorded loop time of the newest replayed sample (s); after a seek, "
+                                           "of the sample before the seek target")
+    start_s: float | None = Field(None, description="recorded loop time at the start of the recording (s); "
+                                                    "null if the file has no summary")
+    end_s: float | None = Field(None, description="recorded loop time at the end of the recording (s); "
+                                                  "null if the file has no summary")
 
 
 class ReplayRequest(_Model):
-    """POST /api/replay: change speed and/or pause (omitted fields are left as they are)."""
+    """POST /api/replay: change speed, seek and/or pause (omitted fields are left as they are)."""
 
     speed: float | None = Field(None, ge=0.25, le=8.0, allow_inf_nan=False, description="x0.25 - x8")
     paused: bool | None = None
+    seek_s: float | None = Field(None, ge=0.0, allow_inf_nan=False, description=(
+        "jump to this recorded loop time (s, clamped to the recording); playing or paused stays as it was, "
+        "after the end the replay plays on from there"))
+
+
+class LayerModel(_Model):
+    """One slab of the tissue stack along the insertion axis, depths from the tissue surface (m)."""
+
+    name: str
+    start_m: float = Field(description="depth of the slab's near face below the tissue surface (m)")
+    thickness_m: float
+    membrane: bool = Field(False, description="a thin embedded membrane (never sent to a blinded operator)")
 
 
 class HelloMsg(_Model):
@@ -141,6 +162,9 @@ class HelloMsg(_Model):
     tip_to_shaft_m: float
     replay: ReplayState | None = Field(None, description="set when the backend replays a recording (no actuator)")
     operator_policy: str = Field("cycle", description="simulated operator policy; `manual` takes POST /api/operator")
+    layers: list[LayerModel] = Field(default_factory=list, description=(
+        "the tissue stack from the surface inwards; for the operator role during a trial session the host "
+        "layers only, without membranes (their depth is a factor of the design)"))
 
 
 class ConditionModel(_Model):
@@ -195,7 +219,18 @@ class ScoreMsg(_Model):
     overshoot_depth_m: float | None
 
 
-StreamMsg = Annotated[Union[HelloMsg, FrameMsg, EventMsg, TrialStatusMsg, ScoreMsg], Field(discriminator="type")]
+class LinkMsg(_Model):
+    """The API's word on the control loop, sent to every client every LINK_PERIOD_S (about 4 Hz)
+    whatever else is sent: a client that hears nothing for 1 s knows the API itself is gone."""
+
+    type: Literal["link"] = "link"
+    loop: Literal["ok", "lost"]
+    reason: str = Field("", description="why the loop is lost (empty while ok)")
+    heartbeat_age_s: float = Field(description="seconds since the loop last published its statistics")
+
+
+StreamMsg = Annotated[Union[HelloMsg, FrameMsg, EventMsg, TrialStatusMsg, ScoreMsg, LinkMsg],
+                      Field(discriminator="type")]
 
 
 class StreamEnvelope(_Model):

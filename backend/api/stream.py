@@ -18,10 +18,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from backend import __version__
-from backend.api.schemas import ChannelBuckets, EventMsg, FrameMsg, SampleView
+from backend.api.schemas import ChannelBuckets, EventMsg, FrameMsg, LinkMsg, SampleView
 from backend.runtime.ring import Telemetry
 from backend.types import (
-    ALARM_MESSAGES, ALARM_PRIORITY, DISPLAY_CHANNELS, LIMIT_ALARMS, PHASE_LABELS, REJECT_MESSAGES, AlarmCode, EventKind,
+    ALARM_MESSAGES, ALARM_PRIORITY, DISPLAY_CHANNELS, LIMIT_ALARMS, PHASE_LABELS, REJECT_MESSAGES, WARNING_ALARMS, AlarmCode,
+    EventKind,
     FeedbackMode, Phase, RejectReason, ReplayStatus, SafetyState,
 )
 
@@ -62,6 +63,7 @@ def event_msg(row: np.void) -> EventMsg:
     kind = EventKind(int(row["kind"]))
     code = int(row["code"])
     priority = None
+    warning = False
     message = ""
     label = ""
     if kind == EventKind.PHASE:
@@ -72,6 +74,7 @@ def event_msg(row: np.void) -> EventMsg:
         label = alarm.name
         priority = _PRIORITY[ALARM_PRIORITY.get(alarm, 3)]
         message = ALARM_MESSAGES.get(alarm, alarm.name)
+        warning = alarm in WARNING_ALARMS
     elif kind == EventKind.CONTROL:
         label = FeedbackMode(code).label
         message = f"feedback {label}, alpha {float(row['value']):g}"
@@ -85,6 +88,12 @@ def event_msg(row: np.void) -> EventMsg:
     elif kind == EventKind.ALARM_ACK:
         label = "acknowledged"
         message = "alarm acknowledged; control resumed"
+    elif kind == EventKind.ALARM_CLEARED:
+        alarm = AlarmCode(code)
+        label = alarm.name
+        priority = _PRIORITY[ALARM_PRIORITY.get(alarm, 3)]
+        message = (f"back on real time (largest lag {float(row['value']) * 1e3:.0f} ms); no sample lost"
+                   if alarm == AlarmCode.BEHIND_REAL_TIME else f"{alarm.name} cleared")
     elif kind == EventKind.LOOP_STARTED:
         label = "loop-started"
         message = "control loop started"
@@ -105,7 +114,7 @@ def event_msg(row: np.void) -> EventMsg:
     return EventMsg(
         seq=int(row["seq"]), kind=kind.name.lower(), label=label, t_s=float(row["t_s"]),
         sample_seq=int(row["sample_seq"]), pos_m=float(row["pos_m"]), tip_depth_m=float(row["tip_depth_m"]),
-        value=float(row["value"]), priority=priority, message=message, cmd_id=int(row["cmd_id"]),
+        value=float(row["value"]), priority=priority, warning=warning, message=message, cmd_id=int(row["cmd_id"]),
     )
 
 
@@ -182,7 +191,7 @@ class StreamClient:
 
 # While a trial session is active the operator role gets no frames and only these event kinds
 # (its own presses and safety), so neither condition nor membrane cues reach it (issue 7 blinding).
-OPERATOR_BLINDED_KINDS = frozenset({"press", "alarm", "estop", "alarm_ack", "loop_started", "rejected"})
+OPERATOR_BLINDED_KINDS = frozenset({"press", "alarm", "estop", "alarm_ack", "alarm_cleared", "loop_started", "rejected"})
 
 
 def blinded_event(msg: EventMsg) -> EventMsg:
@@ -209,6 +218,9 @@ def operator_view(msg, blinded: bool):
     return blinded_event(msg) if blinded and msg.type == "event" else msg
 
 
+LINK_PERIOD_S = 0.25  # LinkMsg period: a client that hears nothing for 1 s has missed four
+
+
 class TelemetryHub:
     """Reads the rings for the whole API process; REST handlers and WebSocket clients read from it."""
 
@@ -219,7 +231,8 @@ class TelemetryHub:
         self.clients: set[StreamClient] = set()
         self.recent_events: collections.deque[EventMsg] = collections.deque(maxlen=1000)
         self.presses = 0
-        self.active_alarm: AlarmCode | None = None
+        self.active_alarm: AlarmCode | None = None  # the latched alarm (until ALARM_ACK)
+        self.active_warnings: set[AlarmCode] = set()  # warnings raised and not yet cleared
         # Replay runs: pacing as last answered by the loop (REPLAY events); the loop starts at x1, playing.
         self.replay_speed = 1.0
         self.replay_status = ReplayStatus.PLAYING
@@ -230,6 +243,9 @@ class TelemetryHub:
         self._pending: list[np.ndarray] = []
         self._pending_lost = 0
         self.version = __version__
+        # The loop's health as (ok, reason, heartbeat age s); the app sets it (backend/api/app.py).
+        self.loop_status = lambda: (True, "", 0.0)
+        self.link = LinkMsg(loop="ok", heartbeat_age_s=0.0)  # the last one sent
         # Trial sessions (backend/trials/manager.py): blinding flag and the running trial's sample sink.
         self.blind_operator = lambda: False
         self.sample_sinks: list = []
@@ -259,9 +275,15 @@ class TelemetryHub:
             kind = int(row["kind"])
             if kind == EventKind.PRESS:
                 self.presses += 1
-            elif (kind in (EventKind.ALARM, EventKind.ESTOP) and self.active_alarm is None
-                  and int(row["code"]) not in LIMIT_ALARMS):  # limit warnings do not latch
+            elif msg.warning:
+                # Limit warnings are one-shot notices (re-raised while the limit acts); the others
+                # stay active until their ALARM_CLEARED event.
+                if int(row["code"]) not in LIMIT_ALARMS:
+                    self.active_warnings.add(AlarmCode(int(row["code"])))
+            elif kind in (EventKind.ALARM, EventKind.ESTOP) and self.active_alarm is None:
                 self.active_alarm = AlarmCode(int(row["code"]))
+            elif kind == EventKind.ALARM_CLEARED:
+                self.active_warnings.discard(AlarmCode(int(row["code"])))
             elif kind == EventKind.ALARM_ACK:
                 self.active_alarm = None
             elif kind == EventKind.REPLAY:
@@ -316,6 +338,26 @@ class TelemetryHub:
             w = wires["operator" if c.role == "operator" else "supervisor"]
             if w is not None:
                 c.put_event(w)
+
+    def publish_link(self) -> LinkMsg:
+        """Tell every client (both roles: it carries nothing blinded) how the loop is."""
+        ok, reason, age = self.loop_status()
+        self.link = msg = LinkMsg(loop="ok" if ok else "lost", reason=reason, heartbeat_age_s=round(age, 3))
+        wire = Wire(msg)
+        for c in self.clients:
+            c.put_event(wire)
+        return msg
+
+    async def run_link(self, on_lost=None) -> None:
+        """Publish a LinkMsg every LINK_PERIOD_S forever (cancelled at shutdown). `on_lost(reason)`
+        is called once when the loop is first found lost."""
+        told = False
+        while True:
+            msg = self.publish_link()
+            if msg.loop == "lost" and not told and on_lost is not None:
+                told = True
+                on_lost(msg.reason)
+            await asyncio.sleep(LINK_PERIOD_S)
 
     async def run(self) -> None:
         """Pump forever (cancelled at shutdown)."""

@@ -27,6 +27,7 @@ class FakeHub:
         self.row = row
         self.presses = 3
         self.active_alarm = None
+        self.active_warnings: set = set()
         self.blinded = False
 
     def latest_row(self):
@@ -39,6 +40,9 @@ class FakeHub:
 class FakeLoop:
     def stats(self) -> LoopStats:
         return LoopStats(True, 1.5, 7500, 7500, 0.1, 0.2, 0.3, 0, 0, 5.0, 9.0, 0.01)
+
+    def status(self) -> tuple[bool, str, float]:
+        return True, "", 0.01
 
 
 @pytest.fixture()

@@ -6,12 +6,26 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
 
 from backend import __version__
 from backend.api.routes.replay import replay_state
-from backend.api.schemas import HelloMsg
+from backend.api.schemas import HelloMsg, LayerModel
+from backend.api.auth import Role
 from backend.api.stream import StreamClient, operator_view
+from backend.config import TissueConfig
 from backend.types import DISPLAY_CHANNELS
 
 router = APIRouter(prefix="/api", tags=["stream"])
 BACKFILL_EVENTS = 50
+
+
+def hello_layers(tissue: TissueConfig, with_membranes: bool) -> list[LayerModel]:
+    """The hello's tissue stack (depths in m from the surface). With membranes: the effective stack
+    (host layers split around each membrane). Without: the host layers whole, so neither a
+    membrane slab nor the gap it splits reveals its depth (blinded operator)."""
+    out, top = [], 0.0
+    for layer in (tissue.stack() if with_membranes else tissue.layers):
+        out.append(LayerModel(name=layer.name, start_m=top, thickness_m=layer.thickness_m,
+                              membrane=bool(layer.membrane) and with_membranes))
+        top += layer.thickness_m
+    return out
 
 
 @router.websocket("/stream")
@@ -25,20 +39,22 @@ async def stream(ws: WebSocket) -> None:
         return
     await ws.accept()
     s = rt.settings
+    # One reading of the blinding flag for the hello and the backfill, so they cannot disagree.
+    blinded = role == Role.OPERATOR and rt.hub.blind_operator()
     hello = HelloMsg(
         version=__version__, role=role.value, dt_s=s.loop.dt_s, bucket_samples=s.api.bucket_samples,
         frame_rate_hz=s.api.frame_rate_hz, channels=list(DISPLAY_CHANNELS),
         tissue_surface_pos_m=s.tissue.surface_pos_m, tissue_thickness_m=s.tissue.thickness_m,
         stroke_m=s.device.stroke_m, tip_to_shaft_m=s.device.tip_to_shaft_m, replay=replay_state(rt),
         operator_policy=s.operator.policy,
+        layers=hello_layers(s.tissue, with_membranes=not blinded),
     )
     client = StreamClient(role=role.value)
     rt.hub.clients.add(client)
     try:
         await ws.send_text(hello.model_dump_json())
         # Backfill recent events so a client that joins late sees the alarm state and last presses.
-        blinded = rt.hub.blind_operator()
-        shown = (e if role.value != "operator" else operator_view(e, blinded) for e in rt.hub.recent_events)
+        shown = (e if role != Role.OPERATOR else operator_view(e, blinded) for e in rt.hub.recent_events)
         for ev in [e for e in shown if e is not None][-BACKFILL_EVENTS:]:
             await ws.send_text(ev.model_dump_json())
         trial_status = getattr(ws.app.state, "trial_status", None)

@@ -2,19 +2,18 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, HTTPException, status
 from fastapi.responses import JSONResponse
 
 from backend import __version__
 from backend.api.auth import Role
 from backend.api.deps import Runtime, get_runtime, require
-from backend.api.schemas import Health, SafetyModel, State, StreamEnvelope
+from backend.api.schemas import ErrorBody, Health, SafetyModel, State, StreamEnvelope
 from backend.api.stream import SAFETY_LABELS
+from backend.runtime.loop import HEARTBEAT_MAX_AGE_S
 from backend.types import ALARM_MESSAGES, PHASE_LABELS, FeedbackMode, Phase, SafetyState
 
 router = APIRouter(prefix="/api", tags=["system"])
-
-HEARTBEAT_MAX_AGE_S = 1.0
 
 
 
@@ -23,13 +22,13 @@ HEARTBEAT_MAX_AGE_S = 1.0
 def health(rt: Runtime = Depends(get_runtime)) -> JSONResponse:
     st = rt.loop.stats()
     if st.running and st.heartbeat_age_s < HEARTBEAT_MAX_AGE_S:
-        status = "ok"
+        word = "ok"
     elif rt.loop.alive:
-        status = "starting"
+        word = "starting"
     else:
-        status = "down"
-    body = Health(status=status, loop_running=st.running, heartbeat_age_s=st.heartbeat_age_s, version=__version__)
-    return JSONResponse(body.model_dump(), status_code=200 if status == "ok" else 503)
+        word = "down"
+    body = Health(status=word, loop_running=st.running, heartbeat_age_s=st.heartbeat_age_s, version=__version__)
+    return JSONResponse(body.model_dump(), status_code=200 if word == "ok" else 503)
 
 
 # Fields of State an operator does not get while a trial session is active (issue 7 blinding).
@@ -37,8 +36,13 @@ BLINDED_STATE_FIELDS = ("pos_m", "tip_depth_m", "tip_force_n", "shaft_force_n", 
                         "phase", "mode", "alpha")
 
 
-@router.get("/state", response_model=State)
+@router.get("/state", response_model=State, responses={503: {"model": ErrorBody}})
 def state(rt: Runtime = Depends(get_runtime), role: Role = Depends(require(Role.OPERATOR))) -> State:
+    """The latest sample, safety and loop statistics; 503 with the reason while the loop is lost
+    (its last sample would look live)."""
+    ok, reason, _ = rt.loop.status()
+    if not ok:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, f"backend lost: {reason}")
     full = _state(rt)
     if role == Role.OPERATOR and rt.hub.blind_operator():
         return full.model_copy(update={**dict.fromkeys(BLINDED_STATE_FIELDS), "blinded": True})
@@ -62,7 +66,8 @@ def _state(rt: Runtime) -> State:
         actuator_force_n=float(row["actuator_force_n"]), phase=PHASE_LABELS[Phase(int(row["phase"]))],
         mode=FeedbackMode(int(row["mode"])).label, alpha=float(row["alpha"]),
         safety=SafetyModel(state=SAFETY_LABELS[safety_state], alarm=alarm.name if alarm else None,
-                           alarm_message=ALARM_MESSAGES.get(alarm) if alarm else None),
+                           alarm_message=ALARM_MESSAGES.get(alarm) if alarm else None,
+                           warnings=sorted(w.name for w in rt.hub.active_warnings)),
         loop=stats, presses=rt.hub.presses,
     )
 
