@@ -15,6 +15,7 @@ reason. Press acknowledgements then carry no depth either.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import sys
@@ -44,20 +45,44 @@ class ConsoleApp:
             self.server.stop()
             raise SystemExit(f"console: port {port} is taken (viser would have used {real}); pick another --port")
         self.port = real
+        # The controls in a fixed column beside the 3D view: nothing covers the needle, and the
+        # WebGL canvas is narrower (its frames are the page's main cost without a GPU).
+        self.server.gui.configure_theme(control_layout="fixed", control_width="large")
         self.stop = threading.Event()
         self._lock = threading.Lock()
         self._last = None
         self._phase = "—"
         self._link = "connecting"
-        self._alarm: str | None = None
+        self._alarm: str | None = None  # the latched alarm, until acknowledged
+        self._warning: tuple[str, str] | None = None  # (label, text) of the active warning, until cleared
         self._blinded = False  # a trial session is active (set from the stream's `trial` messages)
         self._dirty = True
+        self._press_lock = threading.Lock()
+        self._last_press_s = -math.inf  # monotonic time of the last press sent (debounce)
         gui = self.server.gui
+        # The big controls come first, so nothing above them changes height: they never move under
+        # the pointer, whatever the status, alarm and link lines below them do.
+        self.button = gui.add_button("Membrane detected", color="indigo", icon=viser.Icon.TARGET,
+                                     hint="Press as soon as you feel a membrane (or Space; a USB foot pedal "
+                                          "that sends Space works too)")
+        self.estop_button = gui.add_button("E-STOP", color="red", icon=viser.Icon.HAND_STOP,
+                                           hint="Latched emergency stop: the needle is braked, then the actuator "
+                                                "lets go; a supervisor acknowledges it")
+        # Manual operator (backend started with --operator manual): the person drives the hand.
+        self.manual_stop = gui.add_button("Stop hand", visible=False)
+        self.manual_speed = gui.add_slider("Hand speed [mm/s]", min=-10.0, max=10.0, step=0.5, initial_value=0.0,
+                                           visible=False, hint="intended hand velocity; + inserts, - retracts")
+        self.ack = gui.add_markdown("No press yet.")
+        self.alert = gui.add_markdown("")  # link lost, latched alarm, active warning
         # Blinded trial banner: "trial k of n" and ready/running only (the API sends no condition to operators).
         self.trial = gui.add_markdown("")
         self.status = gui.add_markdown("Connecting to the backend…")
-        self.button = gui.add_button("Membrane detected", color="red", hint="Press as soon as you feel a membrane")
-        self.ack = gui.add_markdown("No press yet.")
+        # Space bar (and a foot pedal presenting as a keyboard): viser's command hotkeys reach the
+        # server as events, except while a text field has the focus.
+        self.press_key = gui.add_command("Membrane detected", hotkey="space",
+                                         description="record a membrane detection (same as the button)")
+        self.press_key.on_trigger(lambda _event: self._press())
+        self.estop_button.on_click(lambda _event: self._estop())
         # Replay controls: hidden unless the backend's hello says it replays a recording.
         self._replay: ReplayState | None = None
         self.replay_speed = gui.add_dropdown("Replay speed", tuple(REPLAY_SPEEDS), initial_value="x1", visible=False)
@@ -65,10 +90,12 @@ class ConsoleApp:
         self.replay_speed.on_update(lambda _event: self._set_replay(speed=REPLAY_SPEEDS[self.replay_speed.value]))
         self.replay_pause.on_click(lambda _event: self._set_replay(
             paused=self._replay is not None and self._replay.status == "playing"))
-        # Manual operator (backend started with --operator manual): the person drives the hand.
-        self.manual_speed = gui.add_slider("Hand speed [mm/s]", min=-10.0, max=10.0, step=0.5, initial_value=0.0,
-                                           visible=False, hint="intended hand velocity; + inserts, - retracts")
-        self.manual_stop = gui.add_button("Stop hand", visible=False)
+        # Seek: a "go to" control (the banner says where the replay is); range set from the replay state.
+        self.replay_seek = gui.add_slider("Replay position [s]", min=0.0, max=1.0, step=0.1, initial_value=0.0,
+                                          visible=False, hint="jump the replay to this recorded loop time")
+        self._seek_to: float | None = None
+        self._seeking = False
+        self.replay_seek.on_update(lambda event: event.client is not None and self._seek_replay(self.replay_seek.value))
         self.manual_speed.on_update(lambda _event: self._set_hand_speed(self.manual_speed.value))
         self.manual_stop.on_click(lambda _event: self._stop_hand())
         self.graph = ForceGraph(self.server)
@@ -77,17 +104,34 @@ class ConsoleApp:
 
     # -- inputs ------------------------------------------------------------------------
     def _press(self) -> None:
+        """One "membrane detected" press. Presses within PRESS_DEBOUNCE_S of the last one are one
+        press: a key held down repeats, a pedal bounces, and Space on the focused button is both
+        a click and the hotkey."""
+        now = time.monotonic()
+        with self._press_lock:
+            if now - self._last_press_s < PRESS_DEBOUNCE_S:
+                return
+            self._last_press_s = now
         try:
             ack = self.client.press()
-        except (ApiError, OSError, Exception) as exc:  # noqa: BLE001 - shown to the user, never swallowed
+        except (ApiError, OSError) as exc:  # shown to the user, never swallowed
             self.ack.content = f"**Press not recorded:** {exc}"
             return
         self.ack.content = press_ack_text(ack.press_id, ack.tip_depth_m, ack.loop_time_s, self._blinded)
 
+    def _estop(self) -> None:
+        try:
+            ev = self.client.estop().event
+        except (ApiError, OSError) as exc:  # shown to the user, never swallowed
+            self.ack.content = f"**E-stop NOT confirmed:** {exc}. Use the device's hardware stop."
+            return
+        self.ack.content = (f"**E-STOP latched** at loop time {ev.t_s:.3f} s: the needle is braked, then the "
+                            "actuator lets go; a supervisor acknowledges it")
+
     def _set_hand_speed(self, speed_mm_s: float) -> None:
         try:
             self.client.set_operator_velocity(speed_mm_s * 1e-3)
-        except (ApiError, OSError, Exception) as exc:  # noqa: BLE001 - shown to the user, never swallowed
+        except (ApiError, OSError) as exc:  # shown to the user, never swallowed
             self.ack.content = f"**Hand speed not applied:** {exc}"
 
     def _stop_hand(self) -> None:
@@ -96,13 +140,29 @@ class ConsoleApp:
         else:
             self._set_hand_speed(0.0)
 
-    def _set_replay(self, speed: float | None = None, paused: bool | None = None) -> None:
+    def _seek_replay(self, t_s: float) -> None:
+        """Seek to t_s (s); a dragged slider sends many values: while a seek is in flight only the
+        newest target is sent after it, so the last position the user chose is where the replay ends up."""
+        with self._lock:
+            self._seek_to = t_s
+            if self._seeking:
+                return
+            self._seeking = True
+        while True:
+            with self._lock:
+                t, self._seek_to = self._seek_to, None
+                if t is None:
+                    self._seeking = False
+                    return
+            self._set_replay(seek=t)
+
+    def _set_replay(self, speed: float | None = None, paused: bool | None = None, seek: float | None = None) -> None:
         cur = self._replay
-        if cur is None or (speed is not None and speed == cur.speed and paused is None):
+        if cur is None or (speed is not None and speed == cur.speed and paused is None and seek is None):
             return  # not a replay, or the dropdown echoing a speed the backend already has
         try:
-            self._show_replay(self.client.replay(speed=speed, paused=paused))
-        except (ApiError, OSError, Exception) as exc:  # noqa: BLE001 - shown to the user, never swallowed
+            self._show_replay(self.client.replay(speed=speed, paused=paused, seek=seek))
+        except (ApiError, OSError) as exc:  # shown to the user, never swallowed
             self.ack.content = f"**Replay control failed:** {exc}"
 
     def _show_replay(self, st: ReplayState) -> None:
@@ -114,6 +174,11 @@ class ConsoleApp:
         label = next((k for k, v in REPLAY_SPEEDS.items() if v == st.speed), None)
         if label is not None and self.replay_speed.value != label:
             self.replay_speed.value = label
+        lo = math.floor((st.start_s or 0.0) * 10.0) / 10.0
+        hi = math.ceil((st.end_s if st.end_s is not None else max(st.loop_time_s, lo + 1.0)) * 10.0) / 10.0
+        if hi > lo and (self.replay_seek.min, self.replay_seek.max) != (lo, hi):
+            self.replay_seek.min, self.replay_seek.max = lo, hi
+            self.replay_seek.value = min(max(self.replay_seek.value, lo), hi)
 
     def _on_message(self, msg) -> None:
         if isinstance(msg, FrameMsg):
@@ -132,8 +197,12 @@ class ConsoleApp:
                 self._show_replay(self._replay.model_copy(
                     update={"status": msg.label, "speed": msg.value, "loop_time_s": msg.t_s}))
             with self._lock:
-                if msg.kind in ("alarm", "estop"):
-                    self._alarm = f"{msg.priority} priority: {msg.message}"
+                if msg.kind in ("alarm", "estop") and msg.warning:
+                    self._warning = (msg.label, f"{msg.message} (loop time {msg.t_s:.2f} s)")
+                elif msg.kind in ("alarm", "estop"):
+                    self._alarm = f"{msg.label}, {msg.priority} priority: {msg.message}"
+                elif msg.kind == "alarm_cleared" and self._warning and self._warning[0] == msg.label:
+                    self._warning = None
                 elif msg.kind == "alarm_ack":
                     self._alarm = None
                 self._dirty = True
@@ -149,9 +218,9 @@ class ConsoleApp:
                     self._dirty = True
                     self.ack.content = "No press yet in this session." if msg.active else "No press yet."
         elif isinstance(msg, HelloMsg):
-            self.scene.configure(msg.tissue_thickness_m, msg.tip_to_shaft_m)
+            self.scene.configure(msg.tissue_thickness_m, msg.tip_to_shaft_m, msg.layers)
             self.manual_speed.visible = self.manual_stop.visible = msg.operator_policy == "manual"
-            self.replay_speed.visible = self.replay_pause.visible = msg.replay is not None
+            self.replay_speed.visible = self.replay_pause.visible = self.replay_seek.visible = msg.replay is not None
             if msg.replay is not None:
                 self._show_replay(msg.replay)
             else:
@@ -169,15 +238,18 @@ class ConsoleApp:
             last, link, alarm, dirty = self._last, self._link, self._alarm, self._dirty
             blinded = self._blinded
             replay = self._replay
+            warning = self._warning[1] if self._warning else None
             self._dirty = False
         if not dirty:
             return
+        lost = link.startswith("lost")
+        self.alert.content = alert_text(link, alarm, warning)
         self.graph.plot.visible = not blinded
         self.scene.set_needle_visible(not blinded)
         if blinded:
             lines = [BLINDED_TEXT]
         elif last is not None:
-            self.scene.set_tip_depth(last.tip_depth_m)
+            self.scene.show_sample(last)
             lines = [
                 f"### Needle depth: {last.tip_depth_m * 1e3:.2f} mm",
                 f"**Phase:** {last.phase} &nbsp; **Loop time:** {last.t_s:.2f} s",
@@ -189,10 +261,7 @@ class ConsoleApp:
             lines = ["Waiting for telemetry…"]
         if replay is not None:
             lines.insert(0, replay_text(replay))
-        if alarm:
-            lines.append(f"**ALARM ({alarm})** — acknowledge on the supervisor page")
-        lines.append(f"<small>backend link: {link}</small>")
-        self.status.content = "\n\n".join(lines)
+        self.status.content = grey(lines) if lost else "\n\n".join(lines)
         self.graph.render()
 
     def run(self) -> None:
@@ -203,13 +272,42 @@ class ConsoleApp:
         period = 1.0 / RENDER_HZ
         while not self.stop.is_set():
             t0 = time.monotonic()
-            self._render()
+            if self.server.get_clients():  # no browser: nothing to draw; state stays dirty until one connects
+                # One batch per tick: the viser client applies messages in its WebGL render loop.
+                with self.server.atomic():
+                    self._render()
             if os.getppid() != parent:
                 break  # launched by `needle-console run` and the parent is gone
             self.stop.wait(max(0.0, period - (time.monotonic() - t0)))
         self.stop.set()
         reader.join(timeout=1.0)
         self.server.stop()
+
+
+PRESS_DEBOUNCE_S = 0.25  # presses closer together than this are one press
+_GREY = "#9aa0a6"
+
+
+def alert_text(link: str, alarm: str | None, warning: str | None) -> str:
+    """The one line under the buttons: the link first (nothing else can be trusted without it),
+    then a latched alarm, then an active warning. `link` is the stream reader's status."""
+    parts = []
+    if link.startswith("lost"):
+        why = link.partition(": ")[2] or "no connection"
+        parts.append(f"**BACKEND LOST** — {why}. The numbers below are the last received; "
+                     "reconnecting by itself.")
+    elif link != "connected":
+        parts.append(f"Backend link: {link}")
+    if alarm:
+        parts.append(f"**ALARM** {alarm} — a supervisor acknowledges it on the supervisor page.")
+    if warning:
+        parts.append(f"Warning: {warning}")
+    return "\n\n".join(parts) if parts else "Backend link: connected · no alarm"
+
+
+def grey(lines: list[str]) -> str:
+    """Status lines greyed out: values that are no longer live."""
+    return "\n\n".join(f'<span style="color:{_GREY}">{line.lstrip("#").strip()}</span>' for line in lines)
 
 
 BLINDED_TEXT = ("### Blinded trial: force display hidden\n\n"

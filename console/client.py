@@ -15,9 +15,11 @@ import httpx
 from pydantic import TypeAdapter
 from websockets.sync.client import connect
 
-from backend.api.schemas import EventMsg, PressAck, ReplayState, StreamMsg
+from backend.api.schemas import CommandAck, EventMsg, LinkMsg, PressAck, ReplayState, StreamMsg
 
 _STREAM = TypeAdapter(StreamMsg)
+LINK_SILENCE_S = 1.0  # no message for this long: the backend is lost (it sends one every 0.25 s)
+RECV_POLL_S = 0.1
 
 
 class ApiError(RuntimeError):
@@ -57,9 +59,14 @@ class BackendClient:
     def press(self) -> PressAck:
         return PressAck.model_validate(self._check(self._http.post("/api/press")))
 
-    def replay(self, speed: float | None = None, paused: bool | None = None) -> ReplayState:
-        """POST /api/replay (replay runs only): omitted arguments stay as they are."""
-        body = {k: v for k, v in (("speed", speed), ("paused", paused)) if v is not None}
+    def estop(self) -> CommandAck:
+        """POST /api/estop: latched emergency stop (controlled stop, then force off)."""
+        return CommandAck.model_validate(self._check(self._http.post("/api/estop")))
+
+    def replay(self, speed: float | None = None, paused: bool | None = None, seek: float | None = None) -> ReplayState:
+        """POST /api/replay (replay runs only): omitted arguments stay as they are; `seek` jumps to that
+        recorded loop time (s)."""
+        body = {k: v for k, v in (("speed", speed), ("paused", paused), ("seek_s", seek)) if v is not None}
         return ReplayState.model_validate(self._check(self._http.post("/api/replay", json=body)))
 
     def set_operator_velocity(self, velocity_mps: float) -> EventMsg:
@@ -77,22 +84,43 @@ class BackendClient:
 
     def follow_stream(self, on_message: Callable[[object], None], stop: threading.Event,
                       on_status: Callable[[str], None] | None = None) -> None:
-        """Read the stream until `stop` is set, reconnecting with back-off on any failure."""
+        """Read the stream until `stop` is set, reconnecting with back-off on any failure.
+
+        `on_status` hears "connected" when messages flow, and "lost: <why>" within LINK_SILENCE_S
+        of the last message (the API sends a LinkMsg every 0.25 s whatever else it sends), when
+        the connection fails, or when the API says the loop is lost.
+        """
         backoff = 0.2
+        status = ""
+
+        def tell(text: str) -> None:
+            nonlocal status
+            if text != status and on_status is not None:
+                on_status(text)
+            status = text
+
         while not stop.is_set():
             try:
                 with connect(self.stream_url(), open_timeout=3.0, max_size=8 * 2**20) as ws:
                     backoff = 0.2
-                    if on_status:
-                        on_status("connected")
+                    last_rx = time.monotonic()
+                    loop_ok = True  # as the API's last LinkMsg said
                     while not stop.is_set():
                         try:
-                            raw = ws.recv(timeout=0.5)
+                            raw = ws.recv(timeout=RECV_POLL_S)
                         except TimeoutError:
+                            if time.monotonic() - last_rx > LINK_SILENCE_S:
+                                tell(f"lost: no word from the backend for {LINK_SILENCE_S:g} s")
                             continue
-                        on_message(_STREAM.validate_json(raw))
+                        last_rx = time.monotonic()
+                        msg = _STREAM.validate_json(raw)
+                        if isinstance(msg, LinkMsg):
+                            loop_ok = msg.loop == "ok"
+                            tell("connected" if loop_ok else f"lost: {msg.reason}")
+                        elif loop_ok:
+                            tell("connected")
+                        on_message(msg)
             except Exception as exc:  # noqa: BLE001 - any failure: report and reconnect
-                if on_status:
-                    on_status(f"disconnected ({type(exc).__name__})")
+                tell(f"lost: backend unreachable ({type(exc).__name__}); reconnecting")
                 stop.wait(backoff)
                 backoff = min(backoff * 2.0, 2.0)
