@@ -1,6 +1,7 @@
-// Supervisor page for blinded trial sessions: schedule, current condition, live status and scores.
-// Reads /api/trials/* and WS /api/stream with the supervisor token from ?token=...; message and
-// condition shapes come from GET /api/schema (the wire contract the console also parses).
+// Supervisor page: blinded trial sessions (schedule, current condition, live status, scores) and the
+// safety actions (acknowledge the latched alarm: POST /api/reset; E-stop: POST /api/estop).
+// Reads /api/trials/*, /api/state and WS /api/stream with the supervisor token from ?token=...;
+// message and condition shapes come from GET /api/schema (the wire contract the console also parses).
 "use strict";
 const token = new URLSearchParams(location.search).get("token") || "";
 const $ = (id) => document.getElementById(id);
@@ -10,6 +11,9 @@ let conditionFields = [];   // ConditionModel properties, in schema order
 let scoreFields = [];       // ScoreMsg numeric/outcome properties shown in the score table
 let sessionId = null;
 let lastStatus = null;
+let link = null;
+let trialsReady = false;    // schema read and tables set up: trial/score messages can be shown
+const POLL_MS = 500;
 
 function showError(text) { const e = $("error"); e.hidden = !text; e.textContent = text || ""; }
 
@@ -22,6 +26,7 @@ function fmt(name, v) {
   if (name.endsWith("_s")) return v.toFixed(3) + " s";
   if (name.endsWith("_n")) return v.toFixed(3) + " N";
   if (name.endsWith("_mm")) return v + " mm";
+  if (name === "alpha") return v + "×";
   return String(v);
 }
 
@@ -106,7 +111,44 @@ function renderSample(s) {
   $("phase").textContent = s.phase;
   $("forces").textContent = `${(s.tip_force_n * 1e3).toFixed(0)} mN / ${(s.shaft_force_n * 1e3).toFixed(0)} mN`;
   $("hand").textContent = s.hand_force_n.toFixed(2) + " N";
-  $("mode").textContent = `${s.mode}, α = ${s.alpha}`;
+  $("mode").textContent = `${s.mode}, α = ${s.alpha}× (hand feels α × tip force)`;
+  safety.fromFrame(s);
+}
+
+// Alarm panel: the latched alarm and the Acknowledge button, enabled only while one is latched.
+const safety = new SafetyView((v) => {
+  const ack = $("ack");
+  ack.disabled = !v.latched;
+  if (v.latched) {
+    setLine($("alarm-line"), "ALARM " + v.describe(), "alarm");
+    ack.title = "Acknowledge " + (v.alarm || "the latched alarm") + " and resume control";
+  } else {
+    const why = v.state === null ? "safety not known yet" : "no alarm latched (safety normal)";
+    setLine($("alarm-line"), "Acknowledge disabled: " + why + " · nothing to acknowledge", "");
+    ack.title = "Acknowledge disabled: " + why;
+  }
+});
+
+async function acknowledge() {
+  setLine($("ack-result"), "Acknowledge sent, waiting for the loop …", "pending");
+  const a = await postCommand(token, "/api/reset");
+  if (a.ok) setLine($("ack-result"), `acknowledged at loop time ${a.data.event.t_s.toFixed(3)} s`, "done");
+  else if (a.status === 409) setLine($("ack-result"), `acknowledge refused (HTTP 409): ${a.reason}`, "bad");
+  else setLine($("ack-result"), `acknowledge FAILED: HTTP ${a.status || "– (no answer)"}: ${a.reason}`, "bad");
+  pollState();
+}
+
+async function pollState() {
+  try {
+    const r = await getWithTimeout(token, "/api/state");
+    if (r.ok) safety.fromState(await r.json());
+  } catch (_) { /* the link state says so (health poll) */ }
+}
+
+async function pollHealthBadge() {
+  const hb = await pollHealth(link);
+  $("health").textContent = "health: " + (hb ? hb.status : "unreachable");
+  $("health").className = "badge " + (hb && hb.status === "ok" ? "ok" : "bad");
 }
 
 async function refresh() {
@@ -149,7 +191,11 @@ function onMessage(msg) {
   if (msg.type === "hello" && msg.role !== "supervisor") {
     showError("This page needs the supervisor token (?token=<supervisor token>); conditions are hidden otherwise.");
   } else if (msg.type === "frame") renderSample(msg.last);
-  else if (msg.type === "event" && msg.kind === "press") addPress(msg);
+  else if (msg.type === "event") {
+    if (msg.kind === "press") addPress(msg);
+    safety.fromEvent(msg);
+  }
+  else if (!trialsReady) return;  // init() reads the current trial itself once the schema is in
   else if (msg.type === "trial") {
     renderStatus(msg);
     if (msg.session_id) api("GET", `/api/trials/sessions/${msg.session_id}/schedule`).then(renderSchedule, () => {});
@@ -158,6 +204,12 @@ function onMessage(msg) {
 
 async function init() {
   $("status-link").href = "index.html?token=" + encodeURIComponent(token);
+  // Safety first: these work even if the trial part below cannot start (no schema, wrong token).
+  mountEstop(token, $("estop"), $("estop-result"));
+  $("ack").onclick = acknowledge;
+  link = openStream(token, onMessage);
+  pollEvery(POLL_MS, pollHealthBadge);
+  pollEvery(POLL_MS, pollState);
   try {
     schema = await (await fetch("/api/schema")).json();
   } catch (err) { showError("cannot read /api/schema: " + err.message); return; }
@@ -167,6 +219,7 @@ async function init() {
   scoreFields = Object.keys(defs.ScoreMsg.properties).filter((k) => !skip.has(k));
   header($("schedule"), ["trial", "practice", "state", ...conditionFields, "outcome", "abort reason"]);
   header($("scores"), ["trial", ...scoreFields]);
+  trialsReady = true;
 
   $("create-form").addEventListener("submit", (ev) => {
     ev.preventDefault();
@@ -187,7 +240,6 @@ async function init() {
     showError(err.message.startsWith("401") || err.message.startsWith("403")
       ? "Open this page with ?token=<supervisor token>: " + err.message : err.message);
   }
-  openStream(token, onMessage);
 }
 
 init();
