@@ -91,6 +91,14 @@ def test_per_phase_errors_against_numpy(recorded):
 # -- live replay (needle-console run --replay) ------------------------------------------
 
 
+def _still_rows(n: int) -> np.ndarray:
+    """n recorded samples of a needle at rest in air, loop time advancing by dt (a fault-free replay)."""
+    rows = np.zeros(n, SAMPLE_DTYPE)
+    rows["seq"] = np.arange(1, n + 1)
+    rows["t_s"] = rows["seq"] * 2e-4
+    return rows
+
+
 def _replay_kernel(samples):
     from backend.runtime.kernel import Kernel
     from backend.runtime.ring import Ring
@@ -131,11 +139,12 @@ def test_replay_commands_answer_with_the_resulting_status():
     from backend.runtime.pacing import Pacer
     from backend.types import EventKind, ReplayStatus
 
-    kernel, events = _replay_kernel(np.zeros(100, SAMPLE_DTYPE))
+    kernel, events = _replay_kernel(_still_rows(100))
     pacer = Pacer(kernel.dt_s, 0.0, max_backlog_s=0.05)
     _apply_replay(kernel, pacer, (CMD_REPLAY, 7, 2.0, math.nan), 0.0, 0, False)
     _apply_replay(kernel, pacer, (CMD_REPLAY, 8, math.nan, 1.0), 0.5, 10, False)
     _apply_replay(kernel, pacer, (CMD_REPLAY, 9, 20.0, 0.0), 0.6, 10, False)  # refused: nothing changes
+    kernel.run(100)  # to the end of the recording
     _apply_replay(kernel, pacer, (CMD_REPLAY, 10, math.nan, 0.0), 0.7, 10, True)  # ended: stays so
     rows, _, _ = events.read(0)
     got = [(int(r["cmd_id"]), int(r["kind"]), int(r["code"]), float(r["value"])) for r in rows]
@@ -145,3 +154,118 @@ def test_replay_commands_answer_with_the_resulting_status():
     msgs = [event_msg(r) for r in rows]
     assert [m.label for m in msgs] == ["playing", "paused", "INVALID_VALUE", "ended"]
     assert "holding the last sample" in msgs[-1].message
+
+
+# -- seek (POST /api/replay {"seek_s": t} -> CMD_REPLAY's third value) ----------------------
+
+SEEK_COLUMNS = ("t_s", "pos_m", "tip_force_n", "shaft_force_n", "phase", "safety", "command_force_n", "x_d_m",
+                "est_friction_n", "est_tip_force_n", "est_disturbance_n", "est_param_n_per_m2")
+
+
+def test_replay_plant_seek_lands_before_the_target_and_keeps_counting(recorded):
+    _, samples, _, _ = recorded
+    plant = ReplayPlant(samples)
+    plant.reset()
+    for _ in range(10):
+        plant.step(Command(0.0), 2e-4)
+    t_target = float(samples["t_s"][5000]) - 1e-5  # between samples 4999 and 5000
+    landed = plant.seek(t_target)
+    assert landed == samples["t_s"][4999] and plant.reading.pos_m == samples["pos_m"][4999]
+    assert plant.reading.seq == 10  # the plant's own sequence, never the recorded one
+    r = plant.step(Command(0.0), 2e-4)
+    assert r.t_s == samples["t_s"][5000] and r.tip_force_n == samples["tip_force_n"][5000] and r.seq == 11
+    assert plant.time_range_s == (samples["t_s"][0], samples["t_s"][-1])
+    plant.seek(1e9)  # clamped: the last sample is still to play
+    assert plant.remaining == 1 and plant.step(Command(0.0), 2e-4).t_s == samples["t_s"][-1]
+    plant.seek(0.0)  # back to the reading before the first sample
+    assert plant.remaining == len(samples) and plant.reading.t_s == 0.0
+    with pytest.raises(ValueError):
+        plant.seek(float("nan"))
+
+
+def _ring_rows(ring, first_seq: int) -> np.ndarray:
+    rows, _, _ = ring.read(0)
+    return rows[rows["seq"] >= first_seq]
+
+
+def _alarms(events) -> list[int]:
+    from backend.types import EventKind
+
+    rows, _, _ = events.read(0)
+    return [int(r["code"]) for r in rows if int(r["kind"]) == EventKind.ALARM]
+
+
+@pytest.mark.parametrize("at, to", [(9000, 2500), (3000, 8000)], ids=["back", "forward"])
+def test_seek_restarts_the_pipeline_there_without_a_safety_fault(recorded, at, to):
+    import math
+
+    from backend.runtime.kernel import Kernel
+    from backend.runtime.loop import CMD_REPLAY, _apply_replay
+    from backend.runtime.pacing import Pacer
+    from backend.runtime.ring import Ring
+    from backend.types import EVENT_DTYPE, EventKind, ReplayStatus, SafetyState
+
+    _, samples, _, _ = recorded
+    kernel, events = _replay_kernel(samples)
+    kernel.run(at)
+    assert _alarms(events) == [] and kernel.safety.state == SafetyState.NORMAL
+    pacer = Pacer(kernel.dt_s, 0.0, max_backlog_s=0.05)
+    _apply_replay(kernel, pacer, (CMD_REPLAY, 21, math.nan, math.nan, float(samples["t_s"][to])), 0.0, at, False)
+    rows, _, _ = events.read(0)
+    assert (int(rows[-1]["kind"]), int(rows[-1]["code"]), int(rows[-1]["cmd_id"])) == \
+        (EventKind.REPLAY, ReplayStatus.PLAYING, 21)
+    assert float(rows[-1]["t_s"]) == samples["t_s"][to - 1]  # the answer says where the replay now stands
+    kernel.run(2000)
+    assert _alarms(events) == [] and kernel.safety.state == SafetyState.NORMAL
+    after = _ring_rows(kernel.samples, at + 1)
+    assert len(after) == 2000 and np.array_equal(after["seq"], np.arange(at + 1, at + 2001))  # no sequence gap
+    # From the seek on, the replay is what a loop started at that sample computes (a fresh kernel).
+    s = Ring(memoryview(bytearray(Ring.nbytes(SAMPLE_DTYPE, 4096))), 0, SAMPLE_DTYPE, 4096)
+    e = Ring(memoryview(bytearray(Ring.nbytes(EVENT_DTYPE, 256))), 0, EVENT_DTYPE, 256)
+    fresh = Kernel(settings(), ReplayPlant(samples[to:], float(samples["pos_m"][to - 1]),
+                                           float(samples["tip_depth_m"][to - 1])), s, e)
+    fresh.run(2000)
+    ref, _, _ = s.read(0)
+    for c in SEEK_COLUMNS:
+        assert after[c].tobytes() == ref[c].tobytes(), c
+
+
+def test_a_jump_without_the_seek_reset_is_a_category_0_fault(recorded):
+    """Why the seek resets the kernel: the same jump done on the plant alone trips the supervisor."""
+    from backend.types import AlarmCode, SafetyState
+
+    _, samples, _, _ = recorded
+    kernel, events = _replay_kernel(samples)
+    kernel.run(9000)
+    kernel.plant.seek(float(samples["t_s"][2500]))
+    kernel.run(10)
+    assert _alarms(events)[:1] == [AlarmCode.STALE_READING] and kernel.safety.state == SafetyState.SAFE
+
+
+def test_seek_after_the_end_plays_on_and_a_bad_seek_is_refused():
+    import math
+
+    from backend.plant.replay import ReplayEnd
+    from backend.runtime.loop import CMD_REPLAY, _apply_replay
+    from backend.runtime.pacing import Pacer
+    from backend.types import EventKind, ReplayStatus
+
+    kernel, events = _replay_kernel(_still_rows(300))
+    pacer = Pacer(kernel.dt_s, 0.0, max_backlog_s=0.05)
+    kernel.run(300)
+    with pytest.raises(ReplayEnd):
+        kernel.step()
+    pacer.pause(1.0, 300)  # as the loop does at the end; its `ended` flag stays set from here on
+    _apply_replay(kernel, pacer, (CMD_REPLAY, 31, math.nan, math.nan, -1.0), 1.0, 300, True)  # refused
+    _apply_replay(kernel, pacer, (CMD_REPLAY, 32, math.nan, math.nan, math.inf), 1.0, 300, True)  # refused
+    assert kernel.plant.remaining == 0
+    _apply_replay(kernel, pacer, (CMD_REPLAY, 33, math.nan, math.nan, 0.02), 1.0, 300, True)
+    assert not pacer.paused and kernel.plant.remaining == 201  # plays on from 0.02 s (sample 100)
+    _apply_replay(kernel, pacer, (CMD_REPLAY, 34, math.nan, 1.0), 1.1, 300, True)  # pausing works again
+    rows, _, _ = events.read(0)
+    got = [(int(r["cmd_id"]), int(r["kind"]), int(r["code"])) for r in rows if int(r["cmd_id"]) > 30]
+    assert got == [(31, EventKind.REJECTED, 5), (32, EventKind.REJECTED, 5),
+                   (33, EventKind.REPLAY, ReplayStatus.PLAYING), (34, EventKind.REPLAY, ReplayStatus.PAUSED)]
+    assert pacer.paused
+    kernel.run(201)
+    assert _alarms(events) == []
