@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip
 ARGS   ?=
 
-.PHONY: run test lint install install-test chromium bench clean
+.PHONY: run test lint install install-test chromium bench screenshots clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
@@ -35,10 +35,14 @@ run: install
 
 # Pyflakes-level checks (undefined names, unused imports, shadowing bugs) before the tests.
 lint: install-test
-	$(PY) -m ruff check --select F,E9 backend console tests benchmarks
+	$(PY) -m ruff check --select F,E9 backend console tests benchmarks tools
 
 test: install-test chromium lint
 	$(PY) -m pytest $(ARGS)
+
+# PNGs of the console (normal, alarm, blinded trial, replay) and the status/supervisor pages.
+screenshots: install-test chromium
+	$(PY) tools/screenshots.py --out docs/screenshots
 
 # Each benchmark writes JSON; kill_recording.py (about 20 min for 100 kills) is run by hand.
 bench: install-test chromium

@@ -386,16 +386,17 @@ class LoopConfig:
     """Real-time loop: fixed step, catch-up pacing, ring sizes, real-time placement."""
 
     rate_hz: float = 5000.0
-    # Every 2 steps at 5 kHz: a sample waits at most one wake period plus the OS's wake latency,
-    # so 0.4 ms (not 1 ms) keeps the typical 2-s window's lag p99 at 0.36-0.7 ms instead of
-    # 0.86-1.9 ms on this VM (benchmarks/loop.py --wake-s), for ~2500 wakes/s.
-    wake_period_s: float = 0.0004
+    # One wake per step, sleeping only (spin_s = 0): a step waits for nothing but the OS's wake
+    # latency. On the 2-core VM (benchmarks/loop.py, cyclictest beside it) this gave a lag p99 of
+    # 0.05 ms at 0.15-0.18 of a core, where waking every 2 steps with a 0.1 ms spin gave 0.24 ms
+    # (0.2 ms of it the wake grid) at 0.33-0.34 of a core.
+    wake_period_s: float = 0.0002
     ring_samples: int = 1 << 16  # 13 s at 5 kHz
     ring_events: int = 4096
     stats_window_steps: int = 10000
     seed: int = 1
     # Under SCHED_FIFO only: sleep until this long before a wake, then spin (0 = sleep only).
-    spin_s: float = 0.0001
+    spin_s: float = 0.0
     # Pin the loop to this one of the CPUs it may use (os.sched_getaffinity order; -1 = the last;
     # None = not pinned, so the scheduler may move it to a free CPU, e.g. when several loops share a machine).
     cpu: int | None = -1

@@ -39,3 +39,58 @@ def write_result(path: str | Path, result: dict) -> None:
     text = json.dumps(result, indent=2)
     path.write_text(text)
     print(text)
+
+
+def cpu_cores(cpu_before_s: float, cpu_after_s: float, wall_s: float) -> float:
+    """CPU used between two readings of a process's CPU time (s), in cores: 1.0 = one core busy
+    for all of `wall_s` (s, > 0). A counter that went backwards (a reused id) counts as 0."""
+    if not wall_s > 0.0:
+        raise ValueError(f"wall_s must be > 0, got {wall_s!r}")
+    return max(0.0, cpu_after_s - cpu_before_s) / wall_s
+
+
+def nearest_rank(n: int, q: float) -> int:
+    """0-based index of the q-th percentile (0 <= q <= 100) among n >= 1 sorted values, by nearest
+    rank: the rule the loop's own statistics use (backend/runtime/loop.py `_percentiles`)."""
+    if n < 1 or not 0.0 <= q <= 100.0:
+        raise ValueError(f"need n >= 1 and 0 <= q <= 100, got n={n!r}, q={q!r}")
+    return min(n - 1, int(round(q / 100.0 * (n - 1))))
+
+
+def histogram_percentile(counts: dict[int, int], total: int, q: float) -> float | None:
+    """q-th percentile of `total` values from a histogram {bucket value: count} (e.g. cyclictest's
+    latencies in whole µs). Values beyond the histogram's range (`total` - sum(counts), its
+    overflows) rank above every bucket; None when the percentile falls among them or there is
+    no value."""
+    if total < 1:
+        return None
+    k = nearest_rank(total, q)
+    seen = 0
+    for value in sorted(counts):
+        seen += counts[value]
+        if seen > k:
+            return float(value)
+    return None
+
+
+def ratio(numerator: float | None, denominator: float | None) -> float | None:
+    """numerator / denominator, None when either is missing or the denominator is not > 0."""
+    if numerator is None or denominator is None or not denominator > 0.0:
+        return None
+    return numerator / denominator
+
+
+def stop_group(proc, timeout_s: float) -> None:
+    """Stop a server started with start_new_session=True as Ctrl-C would (SIGINT to its process
+    group), then SIGKILL the group if it has not exited within `timeout_s` (s)."""
+    import os
+    import signal
+    import subprocess
+
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGINT)
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()

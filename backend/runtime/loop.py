@@ -322,23 +322,7 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
                            since_stats_ms=round((woke - next_stats + STATS_PERIOD_S) * 1e3, 3))
             elif tracing:
                 trace.wake(woke, planned)
-            # Commands apply between samples, in arrival order.
-            n_commands = 0
-            while True:
-                try:
-                    cmd = commands.get_nowait()
-                except queue.Empty:
-                    break
-                n_commands += 1
-                last_command = cmd[0]
-                if cmd[0] == CMD_STOP:
-                    return
-                if cmd[0] == CMD_REPLAY and replay:
-                    _apply_replay(kernel, pacer, cmd, now_fn(), steps, ended)
-                    continue
-                kernel.apply(*cmd)
-            now = now_fn()
-            t_commands = now - woke
+            now = woke
             due = pacer.due(now, steps)
             n_steps = due - steps
             while steps < due:
@@ -373,7 +357,24 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
                         kernel.emit(EventKind.ALARM_CLEARED, AlarmCode.BEHIND_REAL_TIME, behind.worst_s)
                 if lag > lag_max:
                     lag_max = lag
-            t_stepped = now_fn() if tracing else 0.0
+            t_stepped = now_fn()
+            # Commands apply between samples, in arrival order: after this wake's steps, so the
+            # queue poll (a lock and a syscall) is not between the wake and the step it is for.
+            n_commands = 0
+            while True:
+                try:
+                    cmd = commands.get_nowait()
+                except queue.Empty:
+                    break
+                n_commands += 1
+                last_command = cmd[0]
+                if cmd[0] == CMD_STOP:
+                    return
+                if cmd[0] == CMD_REPLAY and replay:
+                    _apply_replay(kernel, pacer, cmd, now_fn(), steps, ended)
+                    continue
+                kernel.apply(*cmd)
+            t_commanded = now_fn() if tracing else 0.0
             # Bookkeeping runs right after a batch: the next wake is the furthest away then.
             if now >= next_stats:
                 _publish_stats(stats, now, kernel, due, lags, costs, scratch, filled, overruns, lag_max)
@@ -388,7 +389,8 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
                 next_parent_check = now + 0.2
             t_done = now_fn()
             if tracing:
-                trace.work(woke, t_commands, t_stepped - now, t_done - t_stepped, n_steps, n_commands, last_command)
+                trace.work(woke, t_commanded - t_stepped, t_stepped - woke, t_done - t_commanded, n_steps, n_commands,
+                           last_command)
             planned = max(pacer.next_wake_s(steps, t_done, wake_steps, cfg.wake_period_s), t_done + MIN_SLEEP_S)
             if tracing:
                 ru_slept = getrusage(RUSAGE_THREAD)

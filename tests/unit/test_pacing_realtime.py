@@ -44,11 +44,12 @@ class FakeOS:
         monkeypatch.setattr(os, "setpriority", setpriority)
 
 
-def test_permitted_loop_is_pinned_to_the_last_cpu_at_fifo_and_spins(monkeypatch, capsys):
+def test_permitted_loop_is_pinned_to_the_last_cpu_at_fifo_and_spins_only_when_configured(monkeypatch, capsys):
     fake = FakeOS(monkeypatch, cpus=(0, 1, 3))
-    rt = loop._real_time(LoopConfig())
-    assert rt == loop.RealTime(fifo=True, cpu=3, spin=True, warnings=())
+    rt = loop._real_time(LoopConfig())  # the default sleeps only
+    assert rt == loop.RealTime(fifo=True, cpu=3, spin=False, warnings=())
     assert fake.calls == [("affinity", {3}), ("fifo", loop.LOOP_FIFO_PRIORITY)]
+    assert loop._real_time(LoopConfig(wake_period_s=0.0004, spin_s=0.0001)).spin
     assert capsys.readouterr().err == ""
 
 
