@@ -58,7 +58,8 @@ class ConsoleApp:
         self._blinded = False  # a trial session is active (set from the stream's `trial` messages)
         self._dirty = True
         self._press_lock = threading.Lock()
-        self._last_press_s = -math.inf  # monotonic time of the last press sent (debounce)
+        self._last_press_s = -math.inf  # monotonic time the last press was answered (debounce)
+        self._press_in_flight = False
         gui = self.server.gui
         # The big controls come first, so nothing above them changes height: they never move under
         # the pointer, whatever the status, alarm and link lines below them do.
@@ -104,19 +105,25 @@ class ConsoleApp:
 
     # -- inputs ------------------------------------------------------------------------
     def _press(self) -> None:
-        """One "membrane detected" press. Presses within PRESS_DEBOUNCE_S of the last one are one
-        press: a key held down repeats, a pedal bounces, and Space on the focused button is both
-        a click and the hotkey."""
-        now = time.monotonic()
+        """One "membrane detected" press. Presses while one is on its way or within PRESS_DEBOUNCE_S
+        of its answer are that press: a key held down repeats, a pedal bounces, and Space on the
+        focused button is both a click and the hotkey."""
         with self._press_lock:
-            if now - self._last_press_s < PRESS_DEBOUNCE_S:
+            # While a press is on its way, and for PRESS_DEBOUNCE_S after its answer, further key
+            # events are its bounce: timed here, not when the browser sent them, a bounce can
+            # reach this process well apart from the first press behind a slow answer.
+            if self._press_in_flight or time.monotonic() - self._last_press_s < PRESS_DEBOUNCE_S:
                 return
-            self._last_press_s = now
+            self._press_in_flight = True
         try:
             ack = self.client.press()
         except (ApiError, OSError) as exc:  # shown to the user, never swallowed
             self.ack.content = f"**Press not recorded:** {exc}"
             return
+        finally:
+            with self._press_lock:
+                self._press_in_flight = False
+                self._last_press_s = time.monotonic()
         self.ack.content = press_ack_text(ack.press_id, ack.tip_depth_m, ack.loop_time_s, self._blinded)
 
     def _estop(self) -> None:

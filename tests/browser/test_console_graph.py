@@ -234,8 +234,9 @@ def test_replay_graph_shows_curves_again_after_a_seek_from_the_slider(replaying,
         c = _wait_chart(page, lambda c: c["x"] and target - 0.1 <= c["x"][0] <= target + 0.2
                         and c["x"][1] - c["x"][0] > 0.8 and c["markers"] is not None,
                         f"a second of replay from {target} s, with an event marker")
-        # Not the old history: it began before the target, the graph now begins at it.
-        assert before_x[0] < target - 0.1 <= c["x"][0], (before_x, target, c["x"])
+        # Not the old history: it began before the target (the graph now begins at it), or after it
+        # (the graph now begins earlier than it did), as on a slow machine where the replay ran on.
+        assert before_x[0] < target - 0.1 or c["x"][0] < before_x[0] - 0.1, (before_x, target, c["x"])
         alarms = httpx.get(rc.api_url + "/api/events", params={"kind": "alarm"}, headers=rc.headers(),
                            timeout=10.0).json()
         assert alarms == [], alarms  # the jump raised no safety fault
