@@ -148,6 +148,9 @@ ALARM_PRIORITY = {  # 3 = high, 2 = medium, 1 = low
 LIMIT_ALARMS = frozenset({AlarmCode.STROKE_LIMIT, AlarmCode.VELOCITY_LIMIT})
 # Warnings: raised as ALARM events but never latched (nothing to acknowledge, the device keeps running).
 WARNING_ALARMS = LIMIT_ALARMS | {AlarmCode.BEHIND_REAL_TIME}
+# Warnings that stay raised until their ALARM_CLEARED event; the limit warnings are one-shot
+# notices instead (raised again each time the limit newly acts).
+CLEARED_WARNINGS = WARNING_ALARMS - LIMIT_ALARMS
 
 ALARM_MESSAGES = {
     AlarmCode.NONFINITE_READING: "sensor reading is NaN or infinite",

@@ -54,7 +54,9 @@ class ConsoleApp:
         self._phase = "—"
         self._link = "connecting"
         self._alarm: str | None = None  # the latched alarm, until acknowledged
-        self._warning: tuple[str, str] | None = None  # (label, text) of the active warning, until cleared
+        # (label, text, monotonic s it is shown until) of the newest warning: a limit notice for
+        # LIMIT_NOTICE_S, a warning that is cleared (behind real time) until its alarm_cleared.
+        self._warning: tuple[str, str, float] | None = None
         self._blinded = False  # a trial session is active (set from the stream's `trial` messages)
         self._dirty = True
         self._press_lock = threading.Lock()
@@ -205,7 +207,10 @@ class ConsoleApp:
                     update={"status": msg.label, "speed": msg.value, "loop_time_s": msg.t_s}))
             with self._lock:
                 if msg.kind in ("alarm", "estop") and msg.warning:
-                    self._warning = (msg.label, f"{msg.message} (loop time {msg.t_s:.2f} s)")
+                    if msg.until_cleared or self._warning is None or self._warning[2] != math.inf:
+                        # (a limit notice never hides a warning that is still raised)
+                        until = math.inf if msg.until_cleared else time.monotonic() + LIMIT_NOTICE_S
+                        self._warning = (msg.label, f"{msg.message} (loop time {msg.t_s:.2f} s)", until)
                 elif msg.kind in ("alarm", "estop"):
                     self._alarm = f"{msg.label}, {msg.priority} priority: {msg.message}"
                 elif msg.kind == "alarm_cleared" and self._warning and self._warning[0] == msg.label:
@@ -245,6 +250,8 @@ class ConsoleApp:
             last, link, alarm, dirty = self._last, self._link, self._alarm, self._dirty
             blinded = self._blinded
             replay = self._replay
+            if self._warning is not None and time.monotonic() >= self._warning[2]:
+                self._warning, dirty = None, True  # a limit notice shown long enough
             warning = self._warning[1] if self._warning else None
             self._dirty = False
         if not dirty:
@@ -292,6 +299,7 @@ class ConsoleApp:
 
 
 PRESS_DEBOUNCE_S = 0.25  # presses closer together than this are one press
+LIMIT_NOTICE_S = 3.0  # a limit acting (velocity, stroke) is shown this long after it last acted
 _GREY = "#9aa0a6"
 
 

@@ -90,7 +90,9 @@ class EventMsg(_Model):
     value: float = Field(description="kind-specific: alpha, alarm priority, press id, detector confidence (0-1)")
     priority: Literal["high", "medium", "low"] | None = None
     warning: bool = Field(False, description="an alarm that does not latch: nothing to acknowledge, the device "
-                                             "keeps running (limit acting, behind real time); alarm_cleared ends it")
+                                             "keeps running (limit acting, behind real time)")
+    until_cleared: bool = Field(False, description="a warning that stays active until its alarm_cleared event "
+                                                   "(behind real time); other warnings are one-shot notices")
     message: str = ""
     cmd_id: int = 0
 

@@ -21,7 +21,7 @@ from backend import __version__
 from backend.api.schemas import ChannelBuckets, EventMsg, FrameMsg, LinkMsg, SampleView
 from backend.runtime.ring import Telemetry
 from backend.types import (
-    ALARM_MESSAGES, ALARM_PRIORITY, DISPLAY_CHANNELS, LIMIT_ALARMS, PHASE_LABELS, REJECT_MESSAGES, WARNING_ALARMS, AlarmCode,
+    ALARM_MESSAGES, ALARM_PRIORITY, CLEARED_WARNINGS, DISPLAY_CHANNELS, PHASE_LABELS, REJECT_MESSAGES, WARNING_ALARMS, AlarmCode,
     EventKind,
     FeedbackMode, Phase, RejectReason, ReplayStatus, SafetyState,
 )
@@ -63,7 +63,7 @@ def event_msg(row: np.void) -> EventMsg:
     kind = EventKind(int(row["kind"]))
     code = int(row["code"])
     priority = None
-    warning = False
+    warning = until_cleared = False
     message = ""
     label = ""
     if kind == EventKind.PHASE:
@@ -75,6 +75,7 @@ def event_msg(row: np.void) -> EventMsg:
         priority = _PRIORITY[ALARM_PRIORITY.get(alarm, 3)]
         message = ALARM_MESSAGES.get(alarm, alarm.name)
         warning = alarm in WARNING_ALARMS
+        until_cleared = alarm in CLEARED_WARNINGS
     elif kind == EventKind.CONTROL:
         label = FeedbackMode(code).label
         message = f"feedback {label}, alpha {float(row['value']):g}"
@@ -114,7 +115,8 @@ def event_msg(row: np.void) -> EventMsg:
     return EventMsg(
         seq=int(row["seq"]), kind=kind.name.lower(), label=label, t_s=float(row["t_s"]),
         sample_seq=int(row["sample_seq"]), pos_m=float(row["pos_m"]), tip_depth_m=float(row["tip_depth_m"]),
-        value=float(row["value"]), priority=priority, warning=warning, message=message, cmd_id=int(row["cmd_id"]),
+        value=float(row["value"]), priority=priority, warning=warning, until_cleared=until_cleared,
+        message=message, cmd_id=int(row["cmd_id"]),
     )
 
 
@@ -276,9 +278,7 @@ class TelemetryHub:
             if kind == EventKind.PRESS:
                 self.presses += 1
             elif msg.warning:
-                # Limit warnings are one-shot notices (re-raised while the limit acts); the others
-                # stay active until their ALARM_CLEARED event.
-                if int(row["code"]) not in LIMIT_ALARMS:
+                if msg.until_cleared:  # the one-shot limit notices are never "active"
                     self.active_warnings.add(AlarmCode(int(row["code"])))
             elif kind in (EventKind.ALARM, EventKind.ESTOP) and self.active_alarm is None:
                 self.active_alarm = AlarmCode(int(row["code"]))
