@@ -64,8 +64,10 @@ def start_console(tmp_path: Path, *extra: str) -> RunningConsole:
             raise RuntimeError(f"needle-console exited early ({proc.returncode}):\n{rc.log()}")
         try:
             if httpx.get(rc.api_url + "/api/health", timeout=1.0).status_code == 200:
-                # The console prints its URL when viser is up.
-                if "console: viser on" in rc.log():
+                # The console prints its URL when viser is up; `run` prints the URL block once the API
+                # answers (tests read it).
+                log = rc.log()
+                if "console: viser on" in log and "Ctrl-C stops everything." in log:
                     return rc
         except httpx.HTTPError:
             pass

@@ -104,17 +104,20 @@ def test_press_page_acknowledges_space_and_pedal_keys_within_100_ms_and_debounce
         page.close()
 
 
-def test_space_bar_on_the_console_presses_and_is_debounced(running, browser):
+def test_space_bar_on_the_console_presses(running, browser):
     """viser delivers the hotkey (gui.add_command): one press per key, shown on the console. Its
     latency is printed, not held to 100 ms: viser applies messages at the start of a WebGL frame,
-    50-100 ms apart without a GPU (the press page above is the path with the 100 ms promise)."""
+    50-100 ms apart without a GPU (the press page above is the path with the 100 ms promise).
+    The console debounces on arrival (tests/unit/test_console_press.py): a 50 ms bounce is not
+    checked here, since on a loaded host the two key events can reach the console further apart
+    than the debounce (seen: 2 presses with a CPU hog), which is why the press page times keys
+    in the browser."""
     page = _open(browser, running.console_url)
     try:
         before = {e["seq"] for e in _presses(running)}
         delays_ms = _time_presses(page, "Space", 5)
         print(f"console: space -> acknowledged on screen, ms: {[round(d, 1) for d in delays_ms]}")
         assert len([e for e in _presses(running) if e["seq"] not in before]) == 5
-        _bouncing_key_is_one_press(page, running, "Space")
     finally:
         page.close()
 

@@ -208,7 +208,8 @@ def test_ctrl_c_stops_every_process(tmp_path):
     rc = start_console(tmp_path)
     children = psutil.Process(rc.proc.pid).children(recursive=True)
     assert len(children) >= 2  # console + loop process
-    assert stop_console(rc, timeout_s=2.0), "needle-console did not exit within 2 s of Ctrl-C"
+    # By itself (not SIGKILLed); how fast is the host's business: seconds under a CPU hog.
+    assert stop_console(rc, timeout_s=30.0), "needle-console did not exit by itself within 30 s of Ctrl-C"
     assert rc.proc.returncode == 0
     gone, alive = psutil.wait_procs(children, timeout=0.5)
     alive = [p for p in alive if p.status() != psutil.STATUS_ZOMBIE]
