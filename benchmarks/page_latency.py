@@ -93,7 +93,7 @@ def main() -> int:
         "rendered_ms": stats(rendered),
         "after_paint_ms": stats(lat("next_raf_ms")),
         "rendered_ms_p95": percentile(rendered, 95),
-        "goal_rendered_ms_p95": 50.0,
+        "goal_rendered_ms_p95": 30.0,  # issue 13 (was 50)
         "frames_out_of_order": sum(1 for a, c in zip(recs, recs[1:]) if c["seq"] <= a["seq"]),
         "loop_lag_ms_p99": loop_end["lag_ms_p99"],
         "load_average_at_start": load_start,
