@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from console.app import alert_text, grey
+from tests.conftest import free_port
 
 
 def test_a_lost_link_comes_first_with_its_reason():
@@ -33,14 +34,10 @@ def _alarm(seq: int, label: str, until_cleared: bool, kind: str = "alarm"):
 
 
 def test_a_limit_notice_goes_after_a_while_a_raised_warning_only_when_cleared(monkeypatch):
-    import socket
-
     from console import app as console_app
     from console.app import ConsoleApp
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     app = ConsoleApp(object(), "127.0.0.1", port)
     now = [100.0]
     monkeypatch.setattr(console_app.time, "monotonic", lambda: now[0])

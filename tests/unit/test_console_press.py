@@ -3,7 +3,6 @@ it reaches the console, a press after the debounce counts."""
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 
@@ -12,6 +11,7 @@ import pytest
 from backend.api.schemas import PressAck
 from console import app as console_app
 from console.app import ConsoleApp
+from tests.conftest import free_port
 
 
 class SlowClient:
@@ -32,9 +32,7 @@ class SlowClient:
 
 @pytest.fixture
 def app():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     a = ConsoleApp(SlowClient(), "127.0.0.1", port)
     yield a
     a.server.stop()

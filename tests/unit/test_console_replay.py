@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import socket
-
 import pytest
 
 from backend.api.schemas import EventMsg, HelloMsg, ReplayState
 from console.app import ConsoleApp, replay_text
+from tests.conftest import free_port
 
 HELLO = dict(version="t", role="operator", dt_s=2e-4, bucket_samples=25, frame_rate_hz=30.0, channels=[],
              tissue_surface_pos_m=0.02, tissue_thickness_m=0.06, stroke_m=0.13, tip_to_shaft_m=0.005)
@@ -26,9 +25,7 @@ class FakeClient:
 
 @pytest.fixture
 def app():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     a = ConsoleApp(FakeClient(), "127.0.0.1", port)
     yield a
     a.server.stop()

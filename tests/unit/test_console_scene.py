@@ -5,8 +5,6 @@ NeedleScene on a real viser server (nodes and their colours)."""
 from __future__ import annotations
 
 import random
-import socket
-
 import numpy as np
 import pytest
 import viser
@@ -17,6 +15,7 @@ from console.scene import (
     TIP_FORCE_STOPS, NeedleScene, camera_frame, color_scale_html, event_label_z, label_width_cm, layer_slabs,
     place_labels, quantize_force, ruler_ticks, tip_force_color, view_extent,
 )
+from tests.conftest import free_port
 
 BRAIN = [LayerModel(name="parenchyma", start_m=0.0, thickness_m=0.035),
          LayerModel(name="parenchyma-membrane", start_m=0.035, thickness_m=0.0008, membrane=True),
@@ -165,9 +164,7 @@ def test_camera_frames_the_whole_extent():
 # -- the scene on a real viser server ------------------------------------------------------------
 @pytest.fixture
 def scene():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
     yield NeedleScene(server)
     server.stop()
