@@ -56,16 +56,18 @@ def test_full_store_answers_503_raises_alarm_and_keeps_what_was_acknowledged(tmp
                 break
         assert statuses[-1] == 503, statuses
         assert "full" in r.json()["detail"]
+        # Wait for both: the state reads the newest ring row, the events arrive by the hub's pump
+        # a moment later (seen: the state already stopping, the alarm event not yet polled).
         wait = threading.Event()
         for _ in range(300):
             state = client.get("/api/state", headers=op).json()
-            if state["safety"]["state"] != "normal":
+            alarms = client.get("/api/events", params={"kind": "alarm"}, headers=op).json()
+            if state["safety"]["state"] != "normal" and "RECORDER_FAULT" in {a["label"] for a in alarms}:
                 break
             wait.wait(0.02)
         assert state["safety"]["state"] in ("stopping", "safe")
         # The recorder's alarm was raised (on a loaded machine a loop-overrun alarm may have
         # latched first; the supervisor reports the first alarm, the stream has every one).
-        alarms = client.get("/api/events", params={"kind": "alarm"}, headers=op).json()
         assert "RECORDER_FAULT" in {a["label"] for a in alarms}, alarms
         with pytest.raises(Exception, match="refused"):
             rec.open_trial("session-x", 0)
