@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import signal
 import subprocess
@@ -11,13 +12,23 @@ import sys
 import threading
 import time
 
-from backend.config import ConfigError, Settings
+from backend.config import SECRET_ENV, ConfigError, Settings, scrub_secret_env
 
 
 def _add_net_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1; anything else needs NEEDLE_CONSOLE_TOKEN)")
+    p.add_argument("--host", default=None, help="API bind address (default 127.0.0.1; anything else needs "
+                                                "NEEDLE_CONSOLE_TOKEN and TLS or --insecure-http)")
     p.add_argument("--api-port", type=int, default=None, help="API port (default 8000)")
-    p.add_argument("--console-port", type=int, default=None, help="viser console port (default 8080)")
+    p.add_argument("--console-port", type=int, default=None,
+                   help="viser console's loopback port (default 8080); browsers reach it through the API at /console/")
+    p.add_argument("--tls-cert", default=None, metavar="FILE", help="serve the API over HTTPS with this certificate "
+                                                                   "(PEM; or NEEDLE_CONSOLE_TLS_CERT)")
+    p.add_argument("--tls-key", default=None, metavar="FILE", help="the certificate's private key (PEM)")
+    p.add_argument("--tls-ca", default=None, metavar="FILE",
+                   help="CA bundle the run's own clients (console, health check) verify the API with "
+                        "(or NEEDLE_CONSOLE_TLS_CA; default: the system's CAs)")
+    p.add_argument("--insecure-http", action="store_true",
+                   help="allow plain HTTP on a non-loopback --host (tokens then cross the network in clear)")
 
 
 def _add_plant_args(p: argparse.ArgumentParser) -> None:
@@ -43,9 +54,18 @@ def _settings(args: argparse.Namespace) -> Settings:
     """Settings from the environment and the CLI; with --replay, the recording's configuration."""
     if args.plant and args.replay:
         raise ConfigError("--plant and --replay exclude each other (a replay is its own plant)")
-    settings = Settings.build(host=args.host, api_port=args.api_port, console_port=args.console_port,
+    env = dict(os.environ)
+    if args.insecure_http:
+        env["NEEDLE_CONSOLE_INSECURE_HTTP"] = "1"
+    for var, value in (("NEEDLE_CONSOLE_TLS_CERT", args.tls_cert), ("NEEDLE_CONSOLE_TLS_KEY", args.tls_key),
+                       ("NEEDLE_CONSOLE_TLS_CA", args.tls_ca)):
+        if value:
+            env[var] = value
+    settings = Settings.build(env=env, host=args.host, api_port=args.api_port, console_port=args.console_port,
                               preset=None if args.replay else args.preset, tissue_file=None if args.replay else args.tissue,
                               plant=args.plant)
+    # The secrets now live in `settings` only: no child (loop, writer, emulator) inherits them.
+    scrub_secret_env()
     if args.operator and not args.replay:
         settings = settings.replace(operator=dataclasses.replace(settings.operator, policy=args.operator))
     if args.rate_hz is not None:
@@ -83,9 +103,15 @@ def _serve(settings: Settings, on_started=None, watch_parent: bool = False) -> i
         lost.append(reason)
         server.should_exit = True
 
-    config = uvicorn.Config(create_app(settings, on_loop_lost=on_loop_lost), host=settings.api.host,
-                            port=settings.api.api_port, log_level="warning", timeout_graceful_shutdown=1,
-                            ws_ping_interval=None)
+    a = settings.api
+    # WebSockets: no permessage-deflate (a small compressed frame can inflate to many MB), a
+    # message cap, and pings so a vanished peer is dropped. limit_concurrency caps sockets (503).
+    config = uvicorn.Config(create_app(settings, on_loop_lost=on_loop_lost), host=a.host,
+                            port=a.api_port, log_level="warning", timeout_graceful_shutdown=1,
+                            ws_max_size=a.max_ws_message_bytes, ws_per_message_deflate=False,
+                            ws_ping_interval=a.ws_ping_interval_s, ws_ping_timeout=a.ws_ping_timeout_s,
+                            limit_concurrency=4 * a.max_connections, h11_max_incomplete_event_size=16_384,
+                            ssl_certfile=a.tls_cert or None, ssl_keyfile=a.tls_key or None)
     server = uvicorn.Server(config)
     parent = os.getppid()
 
@@ -116,19 +142,49 @@ def _plant_line(plant: str, emulated: bool = False) -> str:
     return f"needle-console is running on the device at {plant}"
 
 
-def _print_urls(settings: Settings, with_console: bool, emulated: bool = False) -> None:
-    h = _client_host(settings.api.host)
+def _base_url(settings: Settings) -> str:
     a = settings.api
+    return f"{'https' if a.tls else 'http'}://{_client_host(a.host)}:{a.api_port}"
+
+
+TOKENS_FILE = "tokens.json"
+
+
+def write_tokens_file(settings: Settings) -> str:
+    """The run's tokens and login links in `<data dir>/tokens.json`, readable by this user only.
+    Tokens are never printed (stdout ends up in container logs) nor put on a command line."""
+    a = settings.api
+    base = _base_url(settings)
+    path = settings.recording.data_path / TOKENS_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
+    body = {
+        "operator_token": a.operator_token, "supervisor_token": a.supervisor_token,
+        "observer_token": a.observer_token,
+        "console": f"{base}/console/?token={a.operator_token}",
+        "status_page": f"{base}/?token={a.operator_token}",
+        "supervisor_page": f"{base}/supervisor.html?token={a.supervisor_token}",
+        "press_page": f"{base}/press.html?token={a.operator_token}",
+        "observer_console": f"{base}/console/?token={a.observer_token}",
+    }
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        os.fchmod(f.fileno(), 0o600)
+        json.dump(body, f, indent=2)
+    return str(path)
+
+
+def _print_urls(settings: Settings, with_console: bool, emulated: bool = False) -> None:
+    base = _base_url(settings)
+    tokens = write_tokens_file(settings)
     lines = ["", _plant_line(settings.plant, emulated)]
     if with_console:
-        lines.append(f"  console     http://{h}:{a.console_port}/")
+        lines.append(f"  console     {base}/console/   (log in with ?token=OPERATOR_TOKEN once; a cookie keeps it)")
     lines += [
-        f"  API docs    http://{h}:{a.api_port}/docs",
-        f"  status page http://{h}:{a.api_port}/?token={a.operator_token}",
-        f"  supervisor  http://{h}:{a.api_port}/supervisor.html?token={a.supervisor_token}",
-        f"  press page  http://{h}:{a.api_port}/press.html?token={a.operator_token}  (keyboard / foot pedal)",
-        f"  operator token    {a.operator_token}",
-        f"  supervisor token  {a.supervisor_token}",
+        f"  API docs    {base}/docs",
+        f"  status page {base}/?token=OPERATOR_TOKEN",
+        f"  supervisor  {base}/supervisor.html?token=SUPERVISOR_TOKEN",
+        f"  press page  {base}/press.html?token=OPERATOR_TOKEN  (keyboard / foot pedal)",
+        f"  tokens and ready login links: {tokens} (readable by you only)",
         "  Ctrl-C stops everything.",
         "",
     ]
@@ -150,15 +206,20 @@ RESTART_DELAY_S = 1.0
 
 
 def _child_env(settings: Settings, *, console: bool) -> dict[str, str]:
-    """A child's environment: the backend gets both tokens (the ones this run chose, so a restart
-    keeps them), the console only the operator token it presses with."""
-    env = {k: v for k, v in os.environ.items() if k not in ("NEEDLE_CONSOLE_TOKEN", "NEEDLE_CONSOLE_OPERATOR_TOKEN",
-                                                              "NEEDLE_CONSOLE_CLIENT_TOKEN")}
+    """A child's environment: the backend gets every token and the console secret (the ones this
+    run chose, so a restart keeps them); the console only the operator token it presses with and
+    the secret its viser server checks. Nothing else inherits a secret."""
+    env = {k: v for k, v in os.environ.items() if k not in SECRET_ENV}
+    a = settings.api
+    env["NEEDLE_CONSOLE_CONSOLE_SECRET"] = a.console_secret
+    if a.tls_ca:
+        env["NEEDLE_CONSOLE_TLS_CA"] = a.tls_ca
     if console:
-        env["NEEDLE_CONSOLE_CLIENT_TOKEN"] = settings.api.operator_token
+        env["NEEDLE_CONSOLE_CLIENT_TOKEN"] = a.operator_token
     else:
-        env["NEEDLE_CONSOLE_TOKEN"] = settings.api.supervisor_token
-        env["NEEDLE_CONSOLE_OPERATOR_TOKEN"] = settings.api.operator_token
+        env["NEEDLE_CONSOLE_TOKEN"] = a.supervisor_token
+        env["NEEDLE_CONSOLE_OPERATOR_TOKEN"] = a.operator_token
+        env["NEEDLE_CONSOLE_OBSERVER_TOKEN"] = a.observer_token
     return env
 
 
@@ -166,26 +227,30 @@ def _backend_cmd(args: argparse.Namespace, restarted: bool) -> list[str]:
     cmd = [sys.executable, "-m", "backend.cli", "backend", "--supervised"]
     for flag, value in (("--host", args.host), ("--api-port", args.api_port), ("--console-port", args.console_port),
                         ("--preset", args.preset), ("--tissue", args.tissue), ("--operator", args.operator),
-                        ("--replay", args.replay), ("--plant", args.plant), ("--rate-hz", args.rate_hz)):
+                        ("--replay", args.replay), ("--plant", args.plant), ("--rate-hz", args.rate_hz),
+                        ("--tls-cert", args.tls_cert), ("--tls-key", args.tls_key), ("--tls-ca", args.tls_ca)):
         if value is not None:
             cmd += [flag, str(value)]
+    if args.insecure_http:
+        cmd.append("--insecure-http")
     return cmd + (["--restarted"] if restarted else [])
 
 
 def _console_cmd(settings: Settings) -> list[str]:
-    api = f"http://{_client_host(settings.api.host)}:{settings.api.api_port}"
-    return [sys.executable, "-m", "console", "--api-url", api, "--host", settings.api.host,
+    """The viser console always binds loopback: remote browsers reach it through the API's /console/."""
+    return [sys.executable, "-m", "console", "--api-url", _base_url(settings), "--host", "127.0.0.1",
             "--port", str(settings.api.console_port)]
 
 
 def _wait_healthy(settings: Settings, proc: subprocess.Popen, timeout_s: float = 120.0) -> bool:
     import httpx
 
-    url = f"http://{_client_host(settings.api.host)}:{settings.api.api_port}/api/health"
+    url = f"{_base_url(settings)}/api/health"
+    verify = settings.api.tls_ca or True
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and proc.poll() is None:
         try:
-            if httpx.get(url, timeout=1.0).status_code == 200:
+            if httpx.get(url, timeout=1.0, verify=verify).status_code == 200:
                 return True
         except httpx.HTTPError:
             pass
@@ -300,7 +365,8 @@ def _start_emulator(args: argparse.Namespace, timeout_s: float = 60.0) -> tuple[
         cmd += ["--preset", args.preset]
     if args.emulator_faults:
         cmd += ["--faults", args.emulator_faults]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    env = {k: v for k, v in os.environ.items() if k not in SECRET_ENV}  # a device holds no token
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         ready, _, _ = select.select([proc.stdout], [], [], 0.2)
@@ -317,11 +383,10 @@ def _start_emulator(args: argparse.Namespace, timeout_s: float = 60.0) -> tuple[
 
 
 def cmd_console(args: argparse.Namespace) -> int:
-    # Run the viser console as its own program: the backend package never imports viser.
-    argv = [sys.executable, "-m", "console", "--api-url", args.api_url, "--host", args.host or "127.0.0.1",
+    # Run the viser console as its own program: the backend package never imports viser. Its
+    # token and secret come from the environment only (a command line is readable by every user).
+    argv = [sys.executable, "-m", "console", "--api-url", args.api_url, "--host", "127.0.0.1",
             "--port", str(args.console_port or 8080)]
-    if args.token:
-        argv += ["--token", args.token]
     os.execv(sys.executable, argv)
     return 0  # pragma: no cover
 
@@ -362,8 +427,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_backend)
     p = sub.add_parser("console", help="the viser console, a client of a running backend")
     _add_net_args(p)
-    p.add_argument("--api-url", default="http://127.0.0.1:8000")
-    p.add_argument("--token", default=None, help="operator token (or NEEDLE_CONSOLE_CLIENT_TOKEN)")
+    p.add_argument("--api-url", default="http://127.0.0.1:8000",
+                   help="the backend; the operator token comes from NEEDLE_CONSOLE_CLIENT_TOKEN and the viser "
+                        "secret from NEEDLE_CONSOLE_CONSOLE_SECRET (never from the command line)")
     p.set_defaults(func=cmd_console)
     return parser
 

@@ -413,7 +413,8 @@ class LoopConfig:
 
     def validate(self) -> None:
         _require(100.0 <= self.rate_hz <= 20000.0, "loop.rate_hz", "must be in [100, 20000]")
-        _require(self.ring_samples >= 4096, "loop.ring_samples", "must be >= 4096")
+        _require(4096 <= self.ring_samples <= 1 << 22, "loop.ring_samples", "must be in [4096, 4194304]")
+        _require(256 <= self.ring_events <= 1 << 20, "loop.ring_events", "must be in [256, 1048576]")
         _require(0.0 < self.wake_period_s <= 0.01, "loop.wake_period_s", "must be in (0, 0.01] s")
         _require(0.0 <= self.spin_s < self.wake_period_s, "loop.spin_s", "must be in [0, wake_period_s)")
 
@@ -427,15 +428,65 @@ class ApiConfig:
     console_port: int = 8080
     supervisor_token: str = ""
     operator_token: str = ""
+    observer_token: str = ""  # read-only role: watches (blinded like the operator), commands nothing
+    # Shared by the API's /console/ proxy and the viser console only: viser (loopback) refuses
+    # every HTTP request and WebSocket that does not carry it, so no page reaches viser directly.
+    console_secret: str = ""
     frame_rate_hz: float = 30.0
     bucket_samples: int = 25  # 5 ms min/max buckets at 5 kHz
     static_dir: str = ""
+    # Host-header names (no port) and Origins the API accepts; () = derived (allowed_host_names()).
+    allowed_hosts: tuple[str, ...] = ()
+    allowed_origins: tuple[str, ...] = ()
+    tls_cert: str = ""
+    tls_key: str = ""
+    tls_ca: str = ""  # CA bundle the run's own clients (console, health check) trust; "" = the system's
+    insecure_http: bool = False  # plain HTTP beyond loopback, asked for explicitly
+    max_body_bytes: int = 16_384  # larger request bodies are refused before they are read
+    max_ws_message_bytes: int = 65_536
+    max_connections: int = 64  # WebSockets (stream + console proxy) at once
+    ws_ping_interval_s: float = 5.0
+    ws_ping_timeout_s: float = 10.0
+
+    @property
+    def tls(self) -> bool:
+        return bool(self.tls_cert)
+
+    def allowed_host_names(self) -> frozenset[str]:
+        """Host names a request may name in Host: loopback names, the bind address unless it is a
+        wildcard, and `allowed_hosts` (a DNS-rebinding page names its own host and is refused)."""
+        names = {"127.0.0.1", "localhost", "::1", *self.allowed_hosts}
+        if self.host not in ("0.0.0.0", "::", ""):
+            names.add(self.host)
+        return frozenset(n.lower().strip("[]") for n in names)
+
+    def allowed_origin_set(self) -> frozenset[str]:
+        """Origins a browser request may come from: the API's own pages on an allowed host, and
+        `allowed_origins`. Requests without Origin (curl, the console's own client) pass."""
+        scheme = "https" if self.tls else "http"
+        out = set(self.allowed_origins)
+        for name in self.allowed_host_names():
+            shown = f"[{name}]" if ":" in name else name
+            # With the port, and without it for a TLS-terminating proxy on the default port.
+            out.update((f"{scheme}://{shown}:{self.api_port}", f"{scheme}://{shown}"))
+        return frozenset(o.lower().rstrip("/") for o in out)
 
     def validate(self) -> None:
         _require(0 < self.frame_rate_hz <= 60.0, "api.frame_rate_hz", "must be in (0, 60] Hz")
         _require(self.bucket_samples >= 1, "api.bucket_samples", "must be >= 1")
-        _require(len(self.supervisor_token) >= 16, "api.supervisor_token", "must be at least 16 characters")
-        _require(len(self.operator_token) >= 16, "api.operator_token", "must be at least 16 characters")
+        for name in ("supervisor_token", "operator_token", "observer_token", "console_secret"):
+            _require(len(getattr(self, name)) >= 16, f"api.{name}", "must be at least 16 characters")
+        tokens = (self.supervisor_token, self.operator_token, self.observer_token, self.console_secret)
+        _require(len(set(tokens)) == len(tokens), "api.operator_token",
+                 "the supervisor, operator and observer tokens and the console secret must all differ")
+        _require(bool(self.tls_cert) == bool(self.tls_key), "api.tls_key", "--tls-cert and --tls-key go together")
+        _require(is_loopback(self.host) or self.tls or self.insecure_http, "api.host",
+                 f"binding to {self.host} needs TLS (--tls-cert/--tls-key) or an explicit --insecure-http")
+        _require(self.host not in ("0.0.0.0", "::", "") or bool(self.allowed_hosts), "api.allowed_hosts",
+                 f"binding to {self.host} needs NEEDLE_CONSOLE_ALLOWED_HOSTS: the host names clients use "
+                 "(requests naming any other Host are refused, against DNS rebinding)")
+        _require(1024 <= self.max_body_bytes <= 1_048_576, "api.max_body_bytes", "must be in [1 KiB, 1 MiB]")
+        _require(self.max_connections >= 1, "api.max_connections", "must be >= 1")
 
 
 DEFAULT_DATA_DIR = Path(__file__).resolve().parents[1] / "data"
@@ -470,6 +521,19 @@ class RecordingConfig:
         _require(self.compression in MCAP_COMPRESSIONS, "recording.compression",
                  f"must be one of {', '.join(MCAP_COMPRESSIONS)}")
         _require(0.0 < self.behind_fraction < 1.0, "recording.behind_fraction", "must be in (0, 1)")
+
+
+# Environment variables that carry a secret: read once into Settings, then removed from this
+# process's environment (scrub_secret_env) so no child inherits what it does not need.
+SECRET_ENV = ("NEEDLE_CONSOLE_TOKEN", "NEEDLE_CONSOLE_OPERATOR_TOKEN", "NEEDLE_CONSOLE_OBSERVER_TOKEN",
+              "NEEDLE_CONSOLE_CONSOLE_SECRET", "NEEDLE_CONSOLE_CLIENT_TOKEN")
+
+
+def scrub_secret_env(environ=None) -> None:
+    """Drop every secret-bearing variable from `environ` (default os.environ)."""
+    environ = os.environ if environ is None else environ
+    for name in SECRET_ENV:
+        environ.pop(name, None)
 
 
 def is_loopback(host: str) -> bool:
@@ -535,6 +599,15 @@ class Settings:
             console_port=int(console_port if console_port is not None else env.get("NEEDLE_CONSOLE_PORT", 8080)),
             supervisor_token=sup or secrets.token_urlsafe(24),
             operator_token=env.get("NEEDLE_CONSOLE_OPERATOR_TOKEN", "") or secrets.token_urlsafe(24),
+            observer_token=env.get("NEEDLE_CONSOLE_OBSERVER_TOKEN", "") or secrets.token_urlsafe(24),
+            console_secret=env.get("NEEDLE_CONSOLE_CONSOLE_SECRET", "") or secrets.token_urlsafe(24),
+            allowed_hosts=tuple(h.strip() for h in env.get("NEEDLE_CONSOLE_ALLOWED_HOSTS", "").split(",") if h.strip()),
+            allowed_origins=tuple(o.strip() for o in env.get("NEEDLE_CONSOLE_ALLOWED_ORIGINS", "").split(",")
+                                  if o.strip()),
+            tls_cert=env.get("NEEDLE_CONSOLE_TLS_CERT", ""),
+            tls_key=env.get("NEEDLE_CONSOLE_TLS_KEY", ""),
+            tls_ca=env.get("NEEDLE_CONSOLE_TLS_CA", ""),
+            insecure_http=env.get("NEEDLE_CONSOLE_INSECURE_HTTP", "") == "1",
         )
         if "NEEDLE_CONSOLE_FRAME_RATE_HZ" in env:
             api = dataclasses.replace(api, frame_rate_hz=float(env["NEEDLE_CONSOLE_FRAME_RATE_HZ"]))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import IntEnum
+from types import MappingProxyType
 
 import numpy as np
 
@@ -368,6 +369,10 @@ class RejectReason(IntEnum):
     UNSTABLE = 6  # refused by the stability guard (backend/control/stability.py); event value = alpha limit
     NOT_MANUAL = 7  # an operator velocity for a plant whose operator policy is not `manual`
     NOT_SIMULATED = 8  # a phantom change for a plant that is not simulated (mount it by hand)
+    # A control command without a verified alpha limit for its gain set (a gain change always
+    # needs one; backend/control/stability.py `checked_control` computes it outside the loop).
+    UNVERIFIED = 9
+    INTERNAL = 10  # applying the command raised an error; the loop refused it and kept running
 
 
 REJECT_MESSAGES = {
@@ -379,7 +384,53 @@ REJECT_MESSAGES = {
     RejectReason.UNSTABLE: "refused by the stability guard: alpha above the stability limit (event value)",
     RejectReason.NOT_MANUAL: "the plant's operator is not manual (start with --operator manual)",
     RejectReason.NOT_SIMULATED: "the plant is not simulated: mount the phantom by hand and confirm",
+    RejectReason.UNVERIFIED: "no verified stability limit for this gain set: send the change through the API",
+    RejectReason.INTERNAL: "internal error while applying the command: refused, the loop keeps running",
 }
+
+
+@dataclass(frozen=True, slots=True)
+class Bound:
+    """A closed-above interval for a command value: low < v <= high (low <= v if low_inclusive).
+    NaN and infinities are outside every bound."""
+
+    low: float
+    high: float
+    low_inclusive: bool = False
+
+    def contains(self, v: float) -> bool:
+        return (v >= self.low if self.low_inclusive else v > self.low) and v <= self.high and v - v == 0.0
+
+    def field_kwargs(self) -> dict[str, float]:
+        """The same bound as pydantic Field constraints (`Field(..., **b.field_kwargs())`)."""
+        return {("ge" if self.low_inclusive else "gt"): self.low, "le": self.high}
+
+
+# Fixed bounds on what a control command may set: the API's ControlRequest schema and the loop's
+# kernel (backend/runtime/kernel.py CMD_CONTROL) check the same constants. The stability limit
+# for a gain set (<= ALPHA_BOUNDS.high) is computed outside the loop and travels with the command.
+ALPHA_BOUNDS = Bound(1.0, 40.0, low_inclusive=True)
+GAIN_BOUNDS = MappingProxyType({  # ControllerConfig field -> bound (about 50-100x the defaults)
+    "k_if_m_per_n_s": Bound(0.0, 1.0),  # integral gain, m/(N s); default 0.02
+    "k_pf_m_per_n": Bound(0.0, 0.01, low_inclusive=True),  # proportional gain, m/N; default 1e-4
+    "k_a_n_per_m": Bound(0.0, 1.0e5),  # actuator stiffness, N/m; default 2000
+})
+
+
+class OperatorCode(IntEnum):
+    """Code of an OPERATOR event (manual operator policy)."""
+
+    SET = 0  # a CMD_OPERATOR velocity applied (the event answers it: cmd_id set)
+    # No CMD_OPERATOR for MANUAL_DEADMAN_S of loop time while the hand was moving: its intended
+    # velocity went to 0 (event value 0.0, cmd_id 0). Emitted once per lapse.
+    DEADMAN = 1
+
+
+OPERATOR_LABELS = {OperatorCode.SET: "manual-velocity", OperatorCode.DEADMAN: "manual-deadman"}
+# A moving manual hand stops unless a CMD_OPERATOR re-arms it within this much loop time (s);
+# counted in samples by the kernel (backend/runtime/kernel.py), never on the OS clock. The
+# console re-sends a non-zero velocity every 0.1 s.
+MANUAL_DEADMAN_S = 0.25
 
 
 @dataclass(frozen=True, slots=True)

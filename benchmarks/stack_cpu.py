@@ -70,7 +70,8 @@ def run_stack(extra_env: dict[str, str]):
     with open(log_path, "w") as log:
         proc = subprocess.Popen([str(cli), "run", "--api-port", str(api_port), "--console-port", str(console_port)],
                                 stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
-    st = Stack(proc, f"http://127.0.0.1:{api_port}", f"http://127.0.0.1:{console_port}/",
+    st = Stack(proc, f"http://127.0.0.1:{api_port}",
+               f"http://127.0.0.1:{api_port}/console/?token={env['NEEDLE_CONSOLE_OPERATOR_TOKEN']}",
                env["NEEDLE_CONSOLE_OPERATOR_TOKEN"], env["NEEDLE_CONSOLE_TOKEN"], log_path)
     try:
         deadline = time.monotonic() + START_TIMEOUT_S

@@ -25,6 +25,7 @@ import time
 import viser
 
 from backend.api.schemas import EventMsg, FrameMsg, HelloMsg, ReplayState, TrialStatusMsg
+from console import guard
 from console.client import ApiError, BackendClient
 from console.graphs import ForceGraph
 from console.scene import NeedleScene
@@ -39,7 +40,8 @@ REPLAY_SPEEDS = {"x0.25": 0.25, "x0.5": 0.5, "x1": 1.0, "x2": 2.0, "x4": 4.0, "x
 class ConsoleApp:
     def __init__(self, client: BackendClient, host: str, port: int) -> None:
         self.client = client
-        self.server = viser.ViserServer(host=host, port=port, label="needle-console")
+        # verbose=False: viser's banner would print its own URL, which answers only the API's proxy.
+        self.server = viser.ViserServer(host=host, port=port, label="needle-console", verbose=False)
         real = self.server.get_port()
         if real != port:
             self.server.stop()
@@ -64,6 +66,13 @@ class ConsoleApp:
         self._press_lock = threading.Lock()
         self._last_press_s = -math.inf  # monotonic time the last press was answered (debounce)
         self._press_in_flight = False
+        # Manual hand: the speed last asked for (m/s). The backend's deadman zeroes the hand velocity
+        # when no POST /api/operator came for 0.25 s, so a non-zero speed is re-sent every
+        # HAND_KEEPALIVE_S (the keepalive thread); _hand_lock orders those re-sends with the changes,
+        # and the speed is zeroed (and not resumed by itself) when the backend link is lost.
+        self._hand_lock = threading.Lock()
+        self._hand_speed_mps = 0.0
+        self._hand_error: str | None = None
         gui = self.server.gui
         # The big controls come first, so nothing above them changes height: they never move under
         # the pointer, whatever the status, alarm and link lines below them do.
@@ -139,13 +148,40 @@ class ConsoleApp:
         self.ack.content = (f"**E-STOP latched** at loop time {ev.t_s:.3f} s: the needle is braked, then the "
                             "actuator lets go; a supervisor acknowledges it")
 
-    def _set_hand_speed(self, speed_mm_s: float) -> None:
+    def _link_lost(self) -> bool:
+        with self._lock:
+            return self._link.startswith("lost")
+
+    def _send_hand_speed(self, speed_mps: float) -> None:
+        """POST the hand velocity (m/s); a failure is shown once (until a send succeeds again)."""
         try:
-            self.client.set_operator_velocity(speed_mm_s * 1e-3)
+            self.client.set_operator_velocity(speed_mps)
         except (ApiError, OSError) as exc:  # shown to the user, never swallowed
-            self.ack.content = f"**Hand speed not applied:** {exc}"
+            text = f"**Hand speed not applied:** {exc}"
+            if text != self._hand_error:
+                self._hand_error = text
+                self.ack.content = text
+        else:
+            self._hand_error = None
+
+    def _set_hand_speed(self, speed_mm_s: float) -> None:
+        self._hand_speed_mps = speed_mm_s * 1e-3  # (one assignment: the keepalive reads it)
+        if self._hand_speed_mps == 0.0 and self._link_lost():
+            return  # nothing to stop: without the link the backend's deadman has stopped the hand
+        with self._hand_lock:  # sends one at a time, each the newest speed: the last one sent is the last chosen
+            self._hand_error = None  # a new choice: its failure is shown again
+            self._send_hand_speed(self._hand_speed_mps)
+
+    def _keep_hand_alive(self) -> None:
+        """Thread: while the hand speed is non-zero and the link is up, re-send it every HAND_KEEPALIVE_S."""
+        while not self.stop.wait(HAND_KEEPALIVE_S):
+            with self._hand_lock:
+                speed = self._hand_speed_mps
+                if speed != 0.0 and not self._link_lost():
+                    self._send_hand_speed(speed)
 
     def _stop_hand(self) -> None:
+        self._hand_speed_mps = 0.0  # the keepalive stops now, before the slider's round trip
         if self.manual_speed.value != 0.0:
             self.manual_speed.value = 0.0  # its on_update sends the stop
         else:
@@ -248,8 +284,18 @@ class ConsoleApp:
 
     def _on_status(self, text: str) -> None:
         with self._lock:
+            was_lost = self._link.startswith("lost")
             self._link = text
             self._dirty = True
+        if text.startswith("lost") and not was_lost:
+            # The backend's deadman stops the hand without the link; the speed is not resumed by
+            # itself when the link comes back (the person sets it again), and the slider says so.
+            moving = self._hand_speed_mps != 0.0
+            self._hand_speed_mps = 0.0  # (never waits for _hand_lock: a send may hang until its timeout)
+            if moving:
+                self.ack.content = "**Hand stopped:** the backend link was lost; set the hand speed again."
+            if self.manual_speed.value != 0.0:
+                self.manual_speed.value = 0.0
 
     # -- output ------------------------------------------------------------------------
     def _render(self) -> None:
@@ -292,6 +338,8 @@ class ConsoleApp:
         reader = threading.Thread(target=self.client.follow_stream, args=(self._on_message, self.stop, self._on_status),
                                   daemon=True, name="stream-reader")
         reader.start()
+        keepalive = threading.Thread(target=self._keep_hand_alive, daemon=True, name="hand-keepalive")
+        keepalive.start()
         parent = os.getppid()
         period = 1.0 / RENDER_HZ
         while not self.stop.is_set():
@@ -305,10 +353,12 @@ class ConsoleApp:
             self.stop.wait(max(0.0, period - (time.monotonic() - t0)))
         self.stop.set()
         reader.join(timeout=1.0)
+        keepalive.join(timeout=1.0)
         self.server.stop()
 
 
 PRESS_DEBOUNCE_S = 0.25  # presses closer together than this are one press
+HAND_KEEPALIVE_S = 0.1  # a non-zero hand speed is re-sent this often (the backend's deadman: 0.25 s)
 LIMIT_NOTICE_S = 3.0  # a limit acting (velocity, stroke) is shown this long after it last acted
 _GREY = "#9aa0a6"
 
@@ -381,27 +431,49 @@ def press_ack_text(press_id: int, tip_depth_m: float | None, loop_time_s: float,
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="needle-console console")
     p.add_argument("--api-url", default="http://127.0.0.1:8000")
-    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--host", default=guard.LOOPBACK,
+                   help="must be 127.0.0.1: browsers reach the console through the API's /console/ page")
     p.add_argument("--port", type=int, default=8080)
-    p.add_argument("--token", default=None)
     args = p.parse_args(argv)
-    token = args.token or os.environ.get("NEEDLE_CONSOLE_CLIENT_TOKEN") or os.environ.get("NEEDLE_CONSOLE_OPERATOR_TOKEN")
-    if not token:
-        print("console: an operator token is required (--token or NEEDLE_CONSOLE_CLIENT_TOKEN)", file=sys.stderr)
+    if args.host not in (guard.LOOPBACK, "localhost"):
+        print(f"console: refusing --host {args.host}: viser binds {guard.LOOPBACK} only; remote browsers open "
+              "the console through the API's /console/ page (start the API with --host for that)", file=sys.stderr)
         return 2
+    # Secrets come from the environment only (a command line is readable by every user) and
+    # leave it once read, so nothing this process starts inherits them.
+    token = os.environ.get("NEEDLE_CONSOLE_CLIENT_TOKEN") or os.environ.get("NEEDLE_CONSOLE_OPERATOR_TOKEN")
+    if not token:
+        print("console: an operator token is required in NEEDLE_CONSOLE_CLIENT_TOKEN", file=sys.stderr)
+        return 2
+    try:
+        secret = guard.secret_from_env()
+    except guard.GuardError as exc:
+        print(f"console: {exc}", file=sys.stderr)
+        return 2
+    for name in ("NEEDLE_CONSOLE_CLIENT_TOKEN", "NEEDLE_CONSOLE_OPERATOR_TOKEN", "NEEDLE_CONSOLE_TOKEN",
+                 "NEEDLE_CONSOLE_OBSERVER_TOKEN", "NEEDLE_CONSOLE_CONSOLE_SECRET"):
+        os.environ.pop(name, None)
     try:
         os.nice(5)  # the display yields the CPU to the control loop on a shared machine
     except OSError:
         pass
-    client = BackendClient(args.api_url, token)
-    app = ConsoleApp(client, args.host, args.port)
+    client = BackendClient(args.api_url, token, ca_file=os.environ.get("NEEDLE_CONSOLE_TLS_CA") or None)
+    guard.install(secret)  # before the viser server is built: see console/guard.py
+    app = ConsoleApp(client, guard.LOOPBACK, args.port)
+    try:
+        guard.verify(app.port, secret)
+    except guard.GuardError as exc:
+        app.server.stop()
+        print(f"console: {exc}", file=sys.stderr)
+        return 2
 
     def _stop(*_):
         app.stop.set()
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    print(f"console: viser on http://{args.host}:{app.port}/ (backend {args.api_url})", flush=True)
+    print(f"console: viser on http://{guard.LOOPBACK}:{app.port}/ (backend {args.api_url}; only the API's "
+          "/console/ proxy, which holds the console secret, is answered)", flush=True)
     app.run()
     client.close()
     return 0

@@ -6,6 +6,7 @@ API writes; it never touches backend internals.
 
 from __future__ import annotations
 
+import ssl
 import threading
 import time
 from collections.abc import Callable
@@ -27,10 +28,12 @@ class ApiError(RuntimeError):
 
 
 class BackendClient:
-    def __init__(self, api_url: str, token: str, timeout_s: float = 3.0) -> None:
+    def __init__(self, api_url: str, token: str, timeout_s: float = 3.0, ca_file: str | None = None) -> None:
+        """`ca_file`: the CA bundle an https API is verified with (None: the system's)."""
         self.api_url = api_url.rstrip("/")
         self.token = token
-        self._http = httpx.Client(base_url=self.api_url, timeout=timeout_s,
+        self._ssl = ssl.create_default_context(cafile=ca_file) if self.api_url.startswith("https") else None
+        self._http = httpx.Client(base_url=self.api_url, timeout=timeout_s, verify=self._ssl or True,
                                   headers={"Authorization": f"Bearer {token}"})
 
     def close(self) -> None:
@@ -80,7 +83,7 @@ class BackendClient:
     def stream_url(self) -> str:
         parts = urlsplit(self.api_url)
         scheme = "wss" if parts.scheme == "https" else "ws"
-        return urlunsplit((scheme, parts.netloc, parts.path + "/api/stream", f"token={self.token}", ""))
+        return urlunsplit((scheme, parts.netloc, parts.path + "/api/stream", "", ""))  # the token goes in a header
 
     def follow_stream(self, on_message: Callable[[object], None], stop: threading.Event,
                       on_status: Callable[[str], None] | None = None) -> None:
@@ -92,7 +95,7 @@ class BackendClient:
         """
         backoff = 0.2
         status = ""
-
+        api_lost = False  # the status is a loss the API explained (LinkMsg): keep its reason
         def tell(text: str) -> None:
             nonlocal status
             if text != status and on_status is not None:
@@ -101,7 +104,8 @@ class BackendClient:
 
         while not stop.is_set():
             try:
-                with connect(self.stream_url(), open_timeout=3.0, max_size=8 * 2**20) as ws:
+                with connect(self.stream_url(), open_timeout=3.0, max_size=8 * 2**20, ssl=self._ssl,
+                             additional_headers={"Authorization": f"Bearer {self.token}"}) as ws:
                     backoff = 0.2
                     last_rx = time.monotonic()
                     loop_ok = True  # as the API's last LinkMsg said
@@ -116,11 +120,14 @@ class BackendClient:
                         msg = _STREAM.validate_json(raw)
                         if isinstance(msg, LinkMsg):
                             loop_ok = msg.loop == "ok"
+                            api_lost = not loop_ok
                             tell("connected" if loop_ok else f"lost: {msg.reason}")
                         elif loop_ok:
+                            api_lost = False
                             tell("connected")
                         on_message(msg)
             except Exception as exc:  # noqa: BLE001 - any failure: report and reconnect
-                tell(f"lost: backend unreachable ({type(exc).__name__}); reconnecting")
+                if not api_lost:  # after the API's own "loop lost" and its typed close: keep that reason
+                    tell(f"lost: backend unreachable ({type(exc).__name__}); reconnecting")
                 stop.wait(backoff)
                 backoff = min(backoff * 2.0, 2.0)

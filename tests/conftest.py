@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import signal
 import socket
+import ssl
 import subprocess
 import sys
 import time
@@ -33,13 +34,24 @@ class RunningConsole:
     supervisor_token: str
     log_path: Path
     data_dir: Path  # the server's recording folder (NEEDLE_CONSOLE_DATA), private to this server
+    observer_token: str = ""
+
+    def token(self, role: str) -> str:
+        return {"operator": self.operator_token, "supervisor": self.supervisor_token,
+                "observer": self.observer_token}[role]
 
     def headers(self, role: str = "operator") -> dict[str, str]:
-        tok = self.operator_token if role == "operator" else self.supervisor_token
-        return {"Authorization": f"Bearer {tok}"}
+        return {"Authorization": f"Bearer {self.token(role)}"}
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
+
+    def post(self, path: str, role: str = "supervisor", **kw) -> httpx.Response:
+        """POST to the API with `role`'s token (`kw`: httpx's, e.g. json=)."""
+        return httpx.post(self.api_url + path, headers=self.headers(role), timeout=10.0, **kw)
+
+    def get(self, path: str, role: str = "supervisor") -> httpx.Response:
+        return httpx.get(self.api_url + path, headers=self.headers(role), timeout=10.0)
 
 
 def start_console(tmp_path: Path, *extra: str, env: dict[str, str] | None = None) -> RunningConsole:
@@ -49,22 +61,30 @@ def start_console(tmp_path: Path, *extra: str, env: dict[str, str] | None = None
     env = dict(os.environ,
                NEEDLE_CONSOLE_DATA=str(data_dir),
                NEEDLE_CONSOLE_TOKEN="sup-" + os.urandom(12).hex(),
-               NEEDLE_CONSOLE_OPERATOR_TOKEN="op-" + os.urandom(12).hex(), **(env or {}))
+               NEEDLE_CONSOLE_OPERATOR_TOKEN="op-" + os.urandom(12).hex(),
+               NEEDLE_CONSOLE_OBSERVER_TOKEN="obs-" + os.urandom(12).hex(), **(env or {}))
     log_path = tmp_path / f"needle-console-{api_port}.log"
     log = open(log_path, "w")
     proc = subprocess.Popen(
         [str(CLI), "run", "--api-port", str(api_port), "--console-port", str(console_port), *extra],
         stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO, start_new_session=True,
     )
-    rc = RunningConsole(proc, f"http://127.0.0.1:{api_port}", f"http://127.0.0.1:{console_port}/",
-                        env["NEEDLE_CONSOLE_OPERATOR_TOKEN"], env["NEEDLE_CONSOLE_TOKEN"], log_path, data_dir)
+    # The console page through the API's /console/ proxy: a login that redirects to /console/ (viser's
+    # own port answers only the proxy).
+    # With --tls-cert the API speaks HTTPS (verified against --tls-ca, the test's throwaway CA).
+    scheme = "https" if "--tls-cert" in extra else "http"
+    verify = ssl.create_default_context(cafile=extra[extra.index("--tls-ca") + 1]) if "--tls-ca" in extra else True
+    rc = RunningConsole(proc, f"{scheme}://127.0.0.1:{api_port}",
+                        f"{scheme}://127.0.0.1:{api_port}/console/?token={env['NEEDLE_CONSOLE_OPERATOR_TOKEN']}",
+                        env["NEEDLE_CONSOLE_OPERATOR_TOKEN"], env["NEEDLE_CONSOLE_TOKEN"], log_path, data_dir,
+                        env["NEEDLE_CONSOLE_OBSERVER_TOKEN"])
     # Start-up compiles or loads the kernels and imports scipy in two processes: slow on a busy host.
     deadline = time.monotonic() + 180.0
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise RuntimeError(f"needle-console exited early ({proc.returncode}):\n{rc.log()}")
         try:
-            if httpx.get(rc.api_url + "/api/health", timeout=1.0).status_code == 200:
+            if httpx.get(rc.api_url + "/api/health", timeout=1.0, verify=verify).status_code == 200:
                 # The console prints its URL when viser is up; `run` prints the URL block once the API
                 # answers (tests read it).
                 log = rc.log()

@@ -50,7 +50,7 @@ class Run:
                                       str(self.console_port), *args], stdout=self.log, stderr=subprocess.STDOUT,
                                      env=env, cwd=REPO, start_new_session=True)
         self.api = f"http://127.0.0.1:{self.api_port}"
-        self.console = f"http://127.0.0.1:{self.console_port}/"
+        self.console = f"{self.api}/console/?token={self.op}"  # viser answers only the API's proxy
         deadline = time.monotonic() + 180.0
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:

@@ -19,6 +19,9 @@ from fastapi.staticfiles import StaticFiles
 from backend import __version__
 from backend.api.auth import TokenTable
 from backend.api.deps import Runtime
+from backend.api.schemas import ErrorBody
+from backend.api import console_proxy
+from backend.api.edge import EdgeGuard
 from backend.api.routes import commands, manual, replay, samples, stream, system, trials
 from backend.api.stream import TelemetryHub
 from backend.config import Settings
@@ -27,7 +30,6 @@ from backend.runtime.loop import LoopProcess
 from backend.recording.recorder import Recorder, RecorderFault
 from backend.recording.store import StoreError
 from backend.trials.persist import TrialStore
-from backend.runtime.kernel import CMD_ALARM
 
 def _json_safe(value):
     """Replace NaN/Inf (which JSON cannot carry) by their text, recursively."""
@@ -49,6 +51,17 @@ async def _store_error(_: Request, exc: StoreError) -> JSONResponse:
     # A trial change that could not be committed was undone (backend/trials/manager.py).
     return JSONResponse({"detail": f"not recorded: {exc}"}, status_code=503)
 
+
+# Answers any route may give: the edge (400 Host, 403 Origin, 413 body), the token check (401/403),
+# the schema (422) and a backend still starting or a loop lost (503). Documented once for all.
+COMMON_RESPONSES = {
+    400: {"model": ErrorBody, "description": "Host not allowed, or a body that is not valid JSON"},
+    401: {"model": ErrorBody, "description": "missing or invalid bearer token"},
+    403: {"model": ErrorBody, "description": "the token lacks the role, or the Origin is not allowed"},
+    413: {"model": ErrorBody, "description": "request body over the cap"},
+    422: {"model": ErrorBody, "description": "the request does not match the schema, or a value is refused"},
+    503: {"model": ErrorBody, "description": "backend starting, loop lost, or not recorded"},
+}
 
 LOST_GRACE_S = 0.5  # between telling the streams that the loop died and acting on it
 
@@ -73,7 +86,7 @@ def create_app(settings: Settings, on_loop_lost=None) -> FastAPI:
         if settings.recording.enabled:
             # Recorder faults reach the loop as an alarm command (never blocking it).
             recorder = Recorder(settings, loop.telemetry, pid=os.getpid(),
-                                raise_alarm=lambda code: loop.send(CMD_ALARM, hub.new_cmd_id(), float(code)))
+                                raise_alarm=lambda code: loop.send_alarm(hub.new_cmd_id(), float(code)))
             try:
                 await asyncio.get_running_loop().run_in_executor(None, recorder.start)
             except BaseException:
@@ -82,7 +95,8 @@ def create_app(settings: Settings, on_loop_lost=None) -> FastAPI:
         app.state.runtime = Runtime(
             settings=settings, loop=loop, hub=hub,
             tokens=TokenTable(operator_token=settings.api.operator_token,
-                              supervisor_token=settings.api.supervisor_token),
+                              supervisor_token=settings.api.supervisor_token,
+                              observer_token=settings.api.observer_token),
             recorder=recorder,
         )
         if recorder is not None and recorder.store is not None:
@@ -100,6 +114,7 @@ def create_app(settings: Settings, on_loop_lost=None) -> FastAPI:
         hub.sample_sinks.append(app.state.trials.on_samples)
         app.state.trial_status = lambda role: trials.status_msg(app.state.trials, role)
         hub.loop_status = loop.status
+        hub.loop_alive = lambda: loop.alive
 
         def lost(reason: str) -> None:
             print(f"needle-console: backend lost: {reason}", file=sys.stderr, flush=True)
@@ -121,7 +136,7 @@ def create_app(settings: Settings, on_loop_lost=None) -> FastAPI:
                 recorder.stop()  # before the loop releases the shared memory it reads
             loop.stop()
 
-    app = FastAPI(title="needle-console", version=__version__, lifespan=lifespan,
+    app = FastAPI(title="needle-console", version=__version__, lifespan=lifespan, responses=COMMON_RESPONSES,
                   description="Coaxial needle insertion assistant: loop state, commands and telemetry stream.")
     app.state.runtime = None
     app.state.trials = TrialManager()  # the lifespan attaches the study store when recording
@@ -136,6 +151,10 @@ def create_app(settings: Settings, on_loop_lost=None) -> FastAPI:
     app.include_router(manual.router)
     app.include_router(trials.router)
     app.include_router(replay.router)
+    app.include_router(console_proxy.router)
+    # Outermost: nothing (route, page, WebSocket, proxy) runs for a foreign Host or Origin.
+    app.add_middleware(EdgeGuard, hosts=settings.api.allowed_host_names(),
+                       origins=settings.api.allowed_origin_set(), max_body_bytes=settings.api.max_body_bytes)
     static_dir = Path(settings.api.static_dir) if settings.api.static_dir else DEFAULT_STATIC
     if static_dir.is_dir():
         app.mount("/", StaticFiles(directory=static_dir, html=True), name="static")

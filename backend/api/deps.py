@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from backend.api.auth import Role, TokenTable
+from backend.api.auth import Principal, Role, TokenTable
 from backend.api.stream import TelemetryHub
 from backend.config import Settings
 from backend.runtime.loop import LoopProcess
@@ -35,19 +35,30 @@ def get_runtime(request: Request) -> Runtime:
 _bearer = HTTPBearer(auto_error=False)
 
 
+def bearer_token(headers, query_params=None) -> str | None:
+    """The token a request or WebSocket presents: `Authorization: Bearer` or `?token=` (pages)."""
+    header = headers.get("authorization", "")
+    if header.lower().startswith("bearer "):
+        return header[7:].strip() or None
+    return query_params.get("token") if query_params is not None else None
+
+
 def require(role: Role):
-    """Dependency: the request carries `Authorization: Bearer <token>` of a token with `role`."""
+    """Dependency: the request carries `Authorization: Bearer <token>` of a token granting `role`;
+    returns its Principal (role and audit id)."""
 
     def check(
+        request: Request,
         creds: HTTPAuthorizationCredentials | None = Depends(_bearer),
         rt: Runtime = Depends(get_runtime),
-    ) -> Role:
-        roles = rt.tokens.roles(creds.credentials if creds else None)
-        if not roles:
+    ) -> Principal:
+        who = rt.tokens.principal(creds.credentials if creds else None)
+        request.state.principal = who  # for the audit row of routes audited as a whole (backend/api/audit.py)
+        if who is None:
             raise HTTPException(status.HTTP_401_UNAUTHORIZED, "missing or invalid bearer token",
                                 headers={"WWW-Authenticate": "Bearer"})
-        if role not in roles:
+        if role not in who.roles:
             raise HTTPException(status.HTTP_403_FORBIDDEN, f"this action needs the {role.value} role")
-        return Role.SUPERVISOR if Role.SUPERVISOR in roles else Role.OPERATOR
+        return who
 
     return check

@@ -12,7 +12,7 @@ from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from backend.types import LoopStats
+from backend.types import ALPHA_BOUNDS, GAIN_BOUNDS, LoopStats
 
 PROTOCOL_VERSION = 1
 
@@ -22,7 +22,15 @@ class _Model(BaseModel):
 
 
 class Health(_Model):
-    status: Literal["ok", "starting", "down"]
+    status: Literal["ok", "starting", "degraded", "down"] = Field(
+        description="ok: loop, recorder and writer all up; degraded: the loop runs but one part does not")
+    loop: Literal["ok", "starting", "stalled", "down"] = "ok"
+    recorder: Literal["ok", "fault", "off"] = Field("off", description="off: recording disabled")
+    writer: Literal["alive", "dead", "restarting", "stopped", "off"] = Field(
+        "off", description="the recorder's writer process (stopped: before start or after stop)")
+    reason: str = Field("", description="why the recorder is not ok")
+    writer_restarts: int = 0
+    unrecorded_since_wall_s: float | None = Field(None, description="wall time since which nothing is recorded")
     loop_running: bool
     heartbeat_age_s: float
     version: str
@@ -95,6 +103,8 @@ class EventMsg(_Model):
                                                    "(behind real time); other warnings are one-shot notices")
     message: str = ""
     cmd_id: int = 0
+    blinded: bool = Field(False, description="emitted while a trial session blinded the operator: operator and "
+                                             "observer see it without position or depth (or not at all), ever after")
 
 
 class ChannelBuckets(_Model):
@@ -271,11 +281,15 @@ class PressAck(_Model):
 
 class ControlRequest(_Model):
     mode: Literal["tip", "tip+shaft", "transparent", "stage"]
-    alpha: float = Field(ge=1.0, le=40.0, allow_inf_nan=False, description="force scaling gain, 1-40")
+    alpha: float = Field(**ALPHA_BOUNDS.field_kwargs(), allow_inf_nan=False, description="force scaling gain, 1-40")
     # Optional admittance gains (seed 001 eq. 1-2; omitted = unchanged); the stability guard checks the set.
-    k_if_m_per_n_s: float | None = Field(None, gt=0.0, allow_inf_nan=False, description="integral gain, m/(N s)")
-    k_pf_m_per_n: float | None = Field(None, ge=0.0, allow_inf_nan=False, description="proportional gain, m/N")
-    k_a_n_per_m: float | None = Field(None, gt=0.0, allow_inf_nan=False, description="actuator stiffness, N/m")
+    # Bounds: backend/types.py GAIN_BOUNDS, the same ones the kernel enforces.
+    k_if_m_per_n_s: float | None = Field(None, **GAIN_BOUNDS["k_if_m_per_n_s"].field_kwargs(), allow_inf_nan=False,
+                                         description="integral gain, m/(N s), in (0, 1]")
+    k_pf_m_per_n: float | None = Field(None, **GAIN_BOUNDS["k_pf_m_per_n"].field_kwargs(), allow_inf_nan=False,
+                                       description="proportional gain, m/N, in [0, 0.01]")
+    k_a_n_per_m: float | None = Field(None, **GAIN_BOUNDS["k_a_n_per_m"].field_kwargs(), allow_inf_nan=False,
+                                      description="actuator stiffness, N/m, in (0, 100000]")
 
     @field_validator("alpha")
     @classmethod
@@ -287,7 +301,7 @@ class ControlRequest(_Model):
 
 class CommandAck(_Model):
     ok: bool
-    event: EventMsg
+    event: EventMsg | None = Field(description="the loop's answer as this role may see it (null: blinded)")
 
 
 class SampleRange(_Model):
@@ -307,7 +321,9 @@ class OperatorRequest(_Model):
 
 
 class ErrorBody(_Model):
-    detail: str
+    """Every error answer: the reason as text, or (422 from the schema) the list of what was wrong."""
+
+    detail: str | list[dict] = Field(description="why the request was refused")
 
 
 class SessionCreate(_Model):
@@ -315,7 +331,8 @@ class SessionCreate(_Model):
 
     participant: str = Field(max_length=16)
     operator: str = Field(max_length=16)
-    protocol: str = Field("seed001", max_length=256, description="built-in name or path to a .toml file")
+    protocol: str = Field("seed001", max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9_-]*$",
+                          description="a built-in protocol (seed001) or NAME for <data dir>/protocols/NAME.toml")
     seed: int | None = Field(None, ge=0, le=2**63 - 1, description="schedule seed; drawn and recorded when omitted")
 
 

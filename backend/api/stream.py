@@ -18,10 +18,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from backend import __version__
-from backend.api.schemas import ChannelBuckets, EventMsg, FrameMsg, LinkMsg, SampleView
+from backend.api.auth import Role
+from backend.api.schemas import ChannelBuckets, EventMsg, FrameMsg, LinkMsg, SampleView, State
 from backend.runtime.ring import Telemetry
 from backend.types import (
-    DriveState,
+    DriveState, MANUAL_DEADMAN_S, OPERATOR_LABELS, OperatorCode,
     ALARM_MESSAGES, ALARM_PRIORITY, CLEARED_WARNINGS, DISPLAY_CHANNELS, PHASE_LABELS, REJECT_MESSAGES, WARNING_ALARMS, AlarmCode,
     EventKind,
     FeedbackMode, Phase, RejectReason, ReplayStatus, SafetyState,
@@ -67,8 +68,9 @@ DRIVE_MESSAGES = {
 }
 
 
-def event_msg(row: np.void) -> EventMsg:
-    """Translate one EVENT_DTYPE row into its wire message (labels and messages from codes)."""
+def event_msg(row: np.void, blinded: bool = False) -> EventMsg:
+    """Translate one EVENT_DTYPE row into its wire message (labels and messages from codes);
+    `blinded` stamps it as emitted while a trial session blinds the operator."""
     kind = EventKind(int(row["kind"]))
     code = int(row["code"])
     priority = None
@@ -117,8 +119,12 @@ def event_msg(row: np.void) -> EventMsg:
         label = "phantom"
         message = f"simulated phantom: membrane at depth {float(row['value']) * 1e3:.1f} mm"
     elif kind == EventKind.OPERATOR:
-        label = "manual-velocity"
-        message = f"manual operator: intended speed {float(row['value']) * 1e3:.2f} mm/s"
+        if code == OperatorCode.DEADMAN:
+            label = OPERATOR_LABELS[OperatorCode.DEADMAN]
+            message = f"manual operator: no velocity command for {MANUAL_DEADMAN_S:g} s of loop time: hand stopped"
+        else:
+            label = OPERATOR_LABELS[OperatorCode.SET]
+            message = f"manual operator: intended speed {float(row['value']) * 1e3:.2f} mm/s"
     elif kind == EventKind.REPLAY:
         label = REPLAY_LABELS[ReplayStatus(code)]
         message = (f"replay ended at loop time {float(row['t_s']):.3f} s: holding the last sample"
@@ -131,7 +137,7 @@ def event_msg(row: np.void) -> EventMsg:
         seq=int(row["seq"]), kind=kind.name.lower(), label=label, t_s=float(row["t_s"]),
         sample_seq=int(row["sample_seq"]), pos_m=float(row["pos_m"]), tip_depth_m=float(row["tip_depth_m"]),
         value=float(row["value"]), priority=priority, warning=warning, until_cleared=until_cleared,
-        message=message, cmd_id=int(row["cmd_id"]),
+        message=message, cmd_id=int(row["cmd_id"]), blinded=blinded,
     )
 
 
@@ -170,11 +176,12 @@ class StreamClient:
     """Per-client outbox of Wires: frames may be dropped when the client lags, events never."""
 
     max_frames: int = 30
-    role: str = "supervisor"  # "operator" clients are blinded while a trial session is active
+    role: str = "supervisor"  # operator and observer clients are blinded while a trial session is active
     frames: collections.deque = field(default_factory=collections.deque)
     events: collections.deque = field(default_factory=lambda: collections.deque(maxlen=100_000))
     dropped: int = 0
     wake: asyncio.Event = field(default_factory=asyncio.Event)
+    closing: str = ""  # set when the loop is lost: the stream sends what is queued, then closes typed
 
     def put_frame(self, frame: Wire) -> None:
         if len(self.frames) >= self.max_frames:
@@ -206,34 +213,70 @@ class StreamClient:
         return out
 
 
-# While a trial session is active the operator role gets no frames and only these event kinds
-# (its own presses and safety), so neither condition nor membrane cues reach it (issue 7 blinding).
+# While a trial session is active the operator and observer roles get no frames and only these
+# event kinds (their own presses and commands, safety), so neither condition nor membrane cues
+# reach them (issue 7 blinding).
 OPERATOR_BLINDED_KINDS = frozenset({"press", "alarm", "estop", "alarm_ack", "alarm_cleared", "loop_started", "rejected",
-                                    "drive"})
+                                    "drive", "operator"})
+
+# Fields of State an operator or observer does not get while a trial session is active.
+BLINDED_STATE_FIELDS = ("pos_m", "tip_depth_m", "tip_force_n", "shaft_force_n", "hand_force_n", "actuator_force_n",
+                        "phase", "mode", "alpha")
+
+
+# What a trial status message loses for operator and observer, whatever the blinding: the
+# condition and everything that names or implies it.
+TRIAL_HIDDEN = {"condition": None, "phantom": None, "phantom_confirmed": False, "abort_reason": None,
+                "score_source": None}
 
 
 def blinded_event(msg: EventMsg) -> EventMsg:
-    """The operator's copy of an event during a trial session: no position or depth (a press's
-    depth would reveal where the membrane is), and a message without them."""
+    """The blinded copy of an event: no position or depth (a press's depth would reveal where the
+    membrane is), and a message without them."""
     message = "membrane detected (recorded)" if msg.kind == "press" else msg.message
     return msg.model_copy(update={"pos_m": None, "tip_depth_m": None, "message": message})
 
 
-def operator_may_see(msg, blinded: bool) -> bool:
-    """Role filter for the operator: everything when not blinded; else trial status and safety/press events."""
-    if not blinded:
-        return msg.type != "score"
-    if msg.type == "event":
-        return msg.kind in OPERATOR_BLINDED_KINDS
-    return msg.type in ("hello", "trial")
+def sees_everything(role) -> bool:
+    return Role(role) is Role.SUPERVISOR
 
 
-def operator_view(msg, blinded: bool):
-    """What the operator role is shown of `msg`: None (hidden), the blinded copy of an event
-    during a trial session, or `msg` itself. The one rule for the stream, its backfill and REST."""
-    if not operator_may_see(msg, blinded):
+def role_view(role, msg, blinded: bool = False):
+    """What `role` is shown of `msg`: the one rule for the stream, its backfill, REST answers and
+    history. None = hidden.
+
+    The supervisor sees everything. Operator and observer never see a score; an event is judged
+    by the blinding stamped on it when it was emitted (so history stays blinded after the session
+    ends); anything else (frames, state) by `blinded`, the blinding now: then only trial status,
+    hello and link messages pass, and State loses its needle, force, phase and controller fields.
+    """
+    if sees_everything(role):
+        return msg
+    kind = getattr(msg, "type", None)
+    if kind == "score":
         return None
-    return blinded_event(msg) if blinded and msg.type == "event" else msg
+    if kind == "event":
+        if not msg.blinded:
+            return msg
+        return blinded_event(msg) if msg.kind in OPERATOR_BLINDED_KINDS else None
+    if kind == "trial":  # "trial k of n", its state and the presses: never the condition
+        return msg.model_copy(update=TRIAL_HIDDEN)
+    if not blinded or kind in ("hello", "link"):
+        return msg
+    if isinstance(msg, State):
+        return msg.model_copy(update={**dict.fromkeys(BLINDED_STATE_FIELDS), "blinded": True})
+    return None
+
+
+def viewer_events(role, events, since: int = 0, kind: str | None = None) -> list[EventMsg]:
+    """`events` (oldest first) with seq > since (and of `kind`), as `role` may see them."""
+    out = []
+    for e in tuple(events):  # a snapshot (atomic): the pump may append meanwhile
+        if e.seq > since and (kind is None or e.kind == kind):
+            shown = role_view(role, e)
+            if shown is not None:
+                out.append(shown)
+    return out
 
 
 LINK_PERIOD_S = 0.25  # LinkMsg period: a client that hears nothing for 1 s has missed four
@@ -260,13 +303,18 @@ class TelemetryHub:
         self._event_cursor = 0
         self._pending: list[np.ndarray] = []
         self._pending_lost = 0
+        self._pending_blinded = False  # some pending sample was read while blinded: no viewer gets it
         self.version = __version__
         # The loop's health as (ok, reason, heartbeat age s); the app sets it (backend/api/app.py).
         self.loop_status = lambda: (True, "", 0.0)
+        self.loop_alive = lambda: True
         self.link = LinkMsg(loop="ok", heartbeat_age_s=0.0)  # the last one sent
         # Trial sessions (backend/trials/manager.py): blinding flag and the running trial's sample sink.
         self.blind_operator = lambda: False
+        self._was_blinded = False  # the flag at the previous poll (see _stamp)
+        self._hand_speed = 0.0  # the manual hand's last intended speed (m/s), from OPERATOR events
         self.sample_sinks: list = []
+        self._aloop: asyncio.AbstractEventLoop | None = None  # the pump's event loop (publish from threads)
 
     def new_cmd_id(self) -> int:
         return next(self._cmd_ids)
@@ -286,10 +334,19 @@ class TelemetryHub:
             return None
         return ring.rows[(head - 1) % ring.capacity].copy()
 
+    def _stamp(self) -> bool:
+        """Blinding for what this poll reads: blinded now or at the previous poll. A session that
+        ended between two polls leaves events in the ring that were emitted while it ran: they
+        are stamped blinded too (one poll of events at most errs on the blind side)."""
+        now = bool(self.blind_operator())
+        stamp, self._was_blinded = now or self._was_blinded, now
+        return stamp
+
     def poll_events(self) -> None:
         rows, self._event_cursor, _ = self.telemetry.events.read(self._event_cursor)
+        stamp = self._stamp()
         for row in rows:
-            msg = event_msg(row)
+            msg = event_msg(row, blinded=stamp)
             kind = int(row["kind"])
             if kind == EventKind.PRESS:
                 self.presses += 1
@@ -305,18 +362,31 @@ class TelemetryHub:
             elif kind == EventKind.REPLAY:
                 self.replay_status = ReplayStatus(int(row["code"]))
                 self.replay_speed = float(row["value"])
+            elif kind == EventKind.OPERATOR:
+                # The console re-sends a held hand speed every 0.1 s (the loop's deadman): an
+                # unchanged speed answers its command and is recorded, but is not news for the
+                # streams or the history (it would push a latched alarm out of the backfill).
+                repeat = msg.value == self._hand_speed and int(row["code"]) == OperatorCode.SET
+                self._hand_speed = msg.value
+                if repeat:
+                    self._answer(msg)
+                    continue
             self.recent_events.append(msg)
             wire = Wire(msg)
-            op_msg = operator_view(msg, self.blind_operator())
-            op_wire = wire if op_msg is msg else None if op_msg is None else Wire(op_msg)
+            view = role_view(Role.OBSERVER, msg)
+            view_wire = wire if view is msg else None if view is None else Wire(view)
             for c in self.clients:
-                if c.role != "operator":
+                if sees_everything(c.role):
                     c.put_event(wire)
-                elif op_wire is not None:
-                    c.put_event(op_wire)
-            fut = self._waiters.pop(msg.cmd_id, None) if msg.cmd_id else None
-            if fut is not None and not fut.done():
-                fut.set_result(msg)
+                elif view_wire is not None:
+                    c.put_event(view_wire)
+            self._answer(msg)
+
+    def _answer(self, msg: EventMsg) -> None:
+        """Resolve the request waiting for this event's command, if any."""
+        fut = self._waiters.pop(msg.cmd_id, None) if msg.cmd_id else None
+        if fut is not None and not fut.done():
+            fut.set_result(msg)
 
     def poll_samples(self, flush: bool) -> None:
         rows, self._sample_cursor, lost = self.telemetry.samples.read(self._sample_cursor)
@@ -326,6 +396,7 @@ class TelemetryHub:
             self._pending_lost += lost
         if len(rows):
             self._pending.append(rows)
+            self._pending_blinded |= bool(self.blind_operator()) or self._was_blinded
             for sink in self.sample_sinks:
                 sink(rows)
         if flush:
@@ -337,21 +408,39 @@ class TelemetryHub:
         if not self.clients:
             self._pending = []
             self._pending_lost = 0
+            self._pending_blinded = False
             return
         rows = self._pending[0] if len(self._pending) == 1 else np.concatenate(self._pending)
         self._pending = []
-        frame = Wire(build_frame(rows, self.bucket, self._pending_lost))
+        msg = build_frame(rows, self.bucket, self._pending_lost)
+        frame = Wire(msg)
         self._pending_lost = 0
-        blinded = self.blind_operator()
+        shown = role_view(Role.OBSERVER, msg, self._pending_blinded or self.blind_operator()) is not None
+        self._pending_blinded = False
         for c in self.clients:
-            if c.role != "operator" or not blinded:
+            if shown or sees_everything(c.role):
                 c.put_frame(frame)
 
     def publish(self, msg, operator_msg=None) -> None:
-        """Send a trial/score message: `msg` to supervisors, `operator_msg` (None = nothing) to operators."""
-        wires = {"supervisor": Wire(msg), "operator": None if operator_msg is None else Wire(operator_msg)}
+        """Send a trial/score message: `msg` to supervisors, `operator_msg` (None = nothing) to operators
+        and observers. Callable from any thread (sync routes run in a worker pool): the clients'
+        queues are touched on the pump's event loop only."""
+        aloop = self._aloop
+        try:
+            on_loop = aloop is None or asyncio.get_running_loop() is aloop
+        except RuntimeError:
+            on_loop = False
+        if on_loop:
+            self._publish(msg, operator_msg)
+        else:
+            aloop.call_soon_threadsafe(self._publish, msg, operator_msg)
+
+    def _publish(self, msg, operator_msg) -> None:
+        full = Wire(msg)
+        view = None if operator_msg is None else role_view(Role.OBSERVER, operator_msg)
+        view_wire = None if view is None else Wire(view)
         for c in self.clients:
-            w = wires["operator" if c.role == "operator" else "supervisor"]
+            w = full if sees_everything(c.role) else view_wire
             if w is not None:
                 c.put_event(w)
 
@@ -361,6 +450,8 @@ class TelemetryHub:
         self.link = msg = LinkMsg(loop="ok" if ok else "lost", reason=reason, heartbeat_age_s=round(age, 3))
         wire = Wire(msg)
         for c in self.clients:
+            if not ok and not self.loop_alive():  # a stall may pass; a dead process does not
+                c.closing = f"backend lost: {reason}"
             c.put_event(wire)
         return msg
 
@@ -377,7 +468,7 @@ class TelemetryHub:
 
     async def run(self) -> None:
         """Pump forever (cancelled at shutdown)."""
-        loop = asyncio.get_running_loop()
+        loop = self._aloop = asyncio.get_running_loop()
         next_frame = loop.time()
         while True:
             now = loop.time()

@@ -20,6 +20,12 @@ Controller: `AdmittanceController.update` without its clamps (seed 001 eq. 1-2):
 x_int' = x_int + k_if*dt*e, x_d = x_int' + k_pf*e, F = k_a*(x_d - x_enc), applied by the
 plant in the next step (one sample of delay, as in the kernel).
 
+Where it runs: in the API process (`checked_control`, before a command is sent) and at kernel
+construction (`verified_limits`, before the loop's clock starts), never inside the 5 kHz loop:
+one check is a few eigenvalue problems (~0.3 ms, more than a loop period). A control command
+carries the verified alpha limit for its gain set; the loop's kernel only compares against it
+(backend/runtime/kernel.py, CMD_CONTROL).
+
 Margin (documented in docs/architecture.md, "Stability guard"): a setting is accepted when
 the spectral radius rho of the closed-loop map is <= exp(-dt/TAU_MARGIN_S), i.e. every mode
 decays at least with a 2 s time constant. A pure rigid-body translation (no hand spring,
@@ -29,16 +35,20 @@ instability, and is taken out before rho is computed.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
 from backend.config import ControllerConfig, DeviceConfig, HandConfig, LayerConfig, TissueConfig
-from backend.types import FeedbackMode
+from backend.types import ALPHA_BOUNDS, GAIN_BOUNDS, FeedbackMode
 
 TAU_MARGIN_S = 2.0  # every closed-loop mode must decay at least this fast
-ALPHA_MIN, ALPHA_MAX = 1.0, 40.0
+ALPHA_MIN, ALPHA_MAX = ALPHA_BOUNDS.low, ALPHA_BOUNDS.high  # 1, 40
+GAIN_FIELDS = ("k_if_m_per_n_s", "k_pf_m_per_n", "k_a_n_per_m")  # the guarded ControllerConfig gains, in command order
 
 # State order (deviation coordinates), then the controller's integral position.
 XC, VC, XT, VT, XS, VS, XH, VH, XA, VA = range(10)
@@ -302,3 +312,75 @@ def make_guard(settings) -> StabilityGuard:
     """The guard for a `Settings`: its device, hand and dt, and the stiffest tissue front the tip can meet."""
     return StabilityGuard(settings.device, settings.hand, settings.loop.dt_s,
                           contact_stiffness_n_per_m=stiffest_front_n_per_m(settings.tissue, 0.0))
+
+
+@functools.lru_cache(maxsize=64)
+def _limits(device: DeviceConfig, hand: HandConfig, dt_s: float, contact_stiffness_n_per_m: float,
+            gains: tuple[float, float, float]) -> tuple[float, ...]:
+    guard = StabilityGuard(device, hand, dt_s, contact_stiffness_n_per_m=contact_stiffness_n_per_m)
+    ctrl = ControllerConfig(**dict(zip(GAIN_FIELDS, gains)))
+    try:
+        with np.errstate(over="raise", invalid="raise", divide="raise"):
+            return tuple(max_stable_alpha(guard.model, ctrl, m) or 0.0 for m in FeedbackMode)
+    except (np.linalg.LinAlgError, FloatingPointError, OverflowError, ValueError) as exc:
+        raise StabilityError(f"gains {_fmt_gains(ctrl)} could not be verified: {exc}") from None
+
+
+def _gain_set(ctrl: ControllerConfig) -> tuple[float, float, float]:
+    return tuple(float(getattr(ctrl, f)) for f in GAIN_FIELDS)
+
+
+def verified_limits(settings, ctrl: ControllerConfig) -> dict[int, float]:
+    """FeedbackMode value -> the largest stable alpha (0.0: unstable at any alpha) for the gains
+    of `ctrl`, with the guard of `settings` (make_guard). ~10 ms, cached per configuration: for
+    the kernel's start (outside the loop) and the API, never inside the loop. Raises
+    StabilityError when the gains cannot be verified numerically."""
+    lim = _limits(settings.device, settings.hand, settings.loop.dt_s, stiffest_front_n_per_m(settings.tissue, 0.0),
+                  _gain_set(ctrl))
+    return {int(m): a for m, a in zip(FeedbackMode, lim)}
+
+
+def _fmt_gains(ctrl: ControllerConfig) -> str:
+    return (f"k_if={ctrl.k_if_m_per_n_s:g} m/(N s), k_pf={ctrl.k_pf_m_per_n:g} m/N, "
+            f"k_a={ctrl.k_a_n_per_m:g} N/m")
+
+
+def checked_control(settings, current: ControllerConfig, mode: FeedbackMode, alpha: float,
+                    gains: Mapping[str, float]) -> tuple[float, float, float, float]:
+    """Check a control request outside the loop and return the values it carries to the loop.
+
+    `current`: the gains the loop runs with (the API's view: the last acknowledged set);
+    `gains`: GAIN_FIELDS names -> the requested new values (omitted = unchanged). Raises
+    StabilityError, with the reason and the limit, when a value is outside ALPHA_BOUNDS /
+    GAIN_BOUNDS, when the set is unstable at any alpha, or when alpha is above the set's
+    stability limit. Otherwise returns `more` for the CMD_CONTROL tuple
+    (kind, cmd_id, mode, alpha, *more): the complete gain set (k_if, k_pf, k_a; never NaN, so
+    the limit belongs to exactly the gains the loop applies) and alpha_limit, the largest
+    stable alpha for that set in `mode` (max_stable_alpha; alpha <= alpha_limit <= 40). The
+    kernel re-checks only the bounds and alpha <= alpha_limit.
+    """
+    mode = FeedbackMode(mode)
+    unknown = set(gains) - set(GAIN_FIELDS)
+    if unknown:
+        raise StabilityError(f"unknown gain(s) {', '.join(sorted(unknown))}; expected {', '.join(GAIN_FIELDS)}")
+    try:
+        alpha = float(alpha)
+        new = {f: float(v) for f, v in gains.items()}
+    except (TypeError, ValueError) as exc:
+        raise StabilityError(f"alpha and gains must be numbers: {exc}") from None
+    if not ALPHA_BOUNDS.contains(alpha):
+        raise StabilityError(f"alpha {alpha!r} is outside [{ALPHA_BOUNDS.low:g}, {ALPHA_BOUNDS.high:g}]")
+    cfg = dataclasses.replace(current, **new) if new else current
+    for f in GAIN_FIELDS:
+        v, b = float(getattr(cfg, f)), GAIN_BOUNDS[f]
+        if not b.contains(v):
+            low = "[" if b.low_inclusive else "("
+            raise StabilityError(f"{f} = {v!r} is outside {low}{b.low:g}, {b.high:g}]")
+    limit = verified_limits(settings, cfg)[int(mode)]
+    if limit < ALPHA_MIN:
+        raise StabilityError(f"gains {_fmt_gains(cfg)} are unstable in mode {mode.label} at any alpha "
+                             f"(spectral radius at alpha 1 above the limit {rho_limit(settings.loop.dt_s):.6f})")
+    if alpha > limit:
+        raise StabilityError(f"alpha {alpha:g} in mode {mode.label} is above the stability limit "
+                             f"alpha <= {limit:.2f} for {_fmt_gains(cfg)}")
+    return (*_gain_set(cfg), float(limit))

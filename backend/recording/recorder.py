@@ -15,15 +15,44 @@
 - At start, files without summary are finished: those a crash left open (row status 'open',
   writer's flock free; they become 'recovered') and those abandoned at a fault (they stay
   'faulted', with the reason).
+
+Faults and their acknowledgement (`health`, `faulted`, `check_command`, `recover`):
+- `health()` says, cheaply and without blocking, whether recording is real: the recorder ok or
+  faulted (with the reason), the writer process alive, dead (reaped at once: no zombie) or
+  restarting. A writer that exited is "dead" as soon as it has, even before its monitor thread
+  has raised the fault.
+- While faulted, state-changing commands are refused: "nothing is acknowledged before it is on
+  disk", and the samples that would show their effect are not reaching the disk. The API calls
+  `check_command(kind)` before it sends a command to the loop; `commit_command` refuses too
+  (after committing the audit row, so the store still says what the loop did). The e-stop and
+  the acknowledgement are never refused.
+- `recover()` (a worker thread, when a supervisor acknowledges the alarm) makes recording real
+  again or raises RecorderFault with the reason, the fault (and so the alarm) staying: it checks
+  that the data directory takes an fsynced write and the store a commit, and, when the writer
+  failed or died, replaces it: the old writer is stopped and reaped, its files stay 'faulted'
+  with the reason (a trial file open then is finished as faulted, the trial is no longer
+  recorded), and a new writer process continues the run in a new run-level file (a new
+  recordings row) from where the old one stopped. Only then is the fault cleared, so the next
+  fault raises a new RECORDER_FAULT.
+
+Threads: the events thread (SQLite only) lives from `start` to `stop`; each writer process has
+its own pipe and its own monitor thread, the pipe's only reader, which ends with its process.
+A writer generation number tells a retired monitor's reports (and the end of its pipe) from the
+live one's. `_restart_lock` serialises `recover` and `stop`; `_lock` (the trial) and `_req_lock`
+(one request at a time) are held while a writer is retired and while the new one is installed,
+never while a process starts; the monitor takes neither.
 """
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import multiprocessing as mp
+import multiprocessing.connection as mp_connection
 import os
 import queue
 import threading
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Callable
 
@@ -35,8 +64,8 @@ from backend.config import Settings
 from backend.recording.mcap_io import RecordingFormatError, recover
 from backend.recording.store import STORE_FILE, Store, StoreError, settings_json
 from backend.recording.writer import (
-    C_BEHIND, C_CURSOR, C_LOST, F_REC_ID, F_SAMPLES, N_COUNTERS, RUN, TRIAL, Target, counter_index, slot_counters,
-    writer_main,
+    C_BEHIND, C_CURSOR, C_EV_CURSOR, C_LOST, F_REC_ID, F_SAMPLES, N_COUNTERS, RUN, TRIAL, Target, counter_index,
+    slot_counters, writer_main,
 )
 from backend.runtime.ring import Telemetry
 from backend.types import AlarmCode
@@ -46,10 +75,48 @@ _EVENTS_PERIOD_S = 0.02  # how often new event rows are committed
 _STATUS_PERIOD_S = 1.0  # how often the recording rows' counters are committed
 _START_TIMEOUT_S = 60.0  # spawning imports numpy and mcap; a loaded machine is slow
 _REQUEST_TIMEOUT_S = 10.0  # opening/finishing a file (a finish fsyncs)
+_STOP_GRACE_S = 5.0  # a writer asked to stop finishes its files, then exits
+_STORE_RETRY_S = 1.0  # how often the events thread retries a failed store
+_PROBE_BYTES = 1 << 20  # the fsynced write `recover` makes into the recordings directory
+_MIN_FREE_BYTES = 32 << 20  # free space `recover` requires (about a minute of recording)
+# Commands never refused while faulted: backend.runtime.kernel's CMD_ESTOP and CMD_ACK (the
+# acknowledgement path; the API calls `recover` before it sends one). Not imported: the kernel
+# module pulls in the whole controller.
+ALWAYS_ALLOWED = frozenset({"estop", "ack"})
 
 
 class RecorderFault(RuntimeError):
     """Recording failed (disk full, I/O error) or was refused; the message says why."""
+
+
+@dataclass(frozen=True, slots=True)
+class RecorderHealth:
+    """Whether recording is real right now (`Recorder.health()`).
+
+    recorder: "ok" | "fault". writer: "alive" | "dead" | "restarting" (in `recover`) | "stopped"
+    (before `start`, after `stop`). reason: why faulted ("" when ok). restarts: writer processes
+    started by `recover`. writer_pid / writer_exit: the writer process and, once dead, how it
+    ended ("killed by signal 9", "exit code 1"). unrecorded_since_wall_s: wall time of the
+    fault (samples from then on may not be on disk; None when ok, and for the moment between a
+    writer's death and its monitor recording the fault). recording_id: the file the
+    samples go to (0 = none). behind: RECORDER_BEHIND is raised. recover_error: why the last
+    `recover` failed ("" after a success or before any attempt).
+    """
+
+    recorder: str
+    writer: str
+    reason: str
+    restarts: int = 0
+    writer_pid: int = 0
+    writer_exit: str = ""
+    unrecorded_since_wall_s: float | None = None
+    recording_id: int = 0
+    behind: bool = False
+    recover_error: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.recorder == "ok"
 
 
 def is_locked(path: Path) -> bool:
@@ -100,14 +167,33 @@ class Recorder:
         self._req_lock = threading.Lock()  # one request to the writer process at a time
         self._req_n = 0  # number of the last request; the writer echoes it in its reply
         self._replies: queue.SimpleQueue = queue.SimpleQueue()
+        self._restart_lock = threading.Lock()  # one `recover` (or `stop`) at a time
+        self._proc_lock = threading.Lock()  # every exit-code poll (waitpid) of a writer process
+        self._events_lock = threading.Lock()  # the event cursor (events thread, recover, stop)
         self._stop = threading.Event()
         self._stopping = False
+        self._stopped = False
         self._threads: list[threading.Thread] = []
+        self._monitor: threading.Thread | None = None
+        self._events: threading.Thread | None = None
         self._event_cursor = 0
         self._n_files = 0
         self._proc = None
         self._conn = None
         self._counters = None
+        # Fault bookkeeping (under _fault_lock): whether the writer side failed (recover must
+        # replace the writer), when recording stopped being real, and faults that arrive while
+        # `recover` is checking (they make it fail instead of being cleared with the old one).
+        self._writer_failed = False
+        self._fault_wall_s: float | None = None
+        self._watch_faults = False
+        self._late_fault = ""
+        self._gen = 0  # writer generation: a retired monitor's reports no longer count
+        self._writer_started = False  # the current writer process said "ok" (its cursors are real)
+        self._resume_from: tuple[int, int] | None = None  # (sample, event) cursors for the next writer
+        self._restarting = False
+        self._recover_error = ""
+        self.restarts = 0
 
     # -- lifecycle ----------------------------------------------------------------------
     def start(self) -> None:
@@ -124,68 +210,133 @@ class Recorder:
             raise RecorderFault(f"recording store unusable: {exc}") from exc
         samples, events = self.telemetry.samples, self.telemetry.events
         self._event_cursor = max(0, events.head - events.capacity)
-        ctx = mp.get_context("spawn")
-        self._counters = ctx.RawArray("q", N_COUNTERS)
-        self._conn, child = ctx.Pipe(duplex=True)
-        self._proc = ctx.Process(
-            target=writer_main, name="needle-console-recorder", daemon=True,
-            args=(self.settings, self.telemetry.name, (samples.capacity, events.capacity), child, self._counters,
-                  run_target, max(0, samples.head - samples.capacity), self._event_cursor, self._opener))
-        self._proc.start()
-        child.close()
-        try:
-            reply = self._conn.recv() if self._conn.poll(_START_TIMEOUT_S) else (
-                "error", 0, f"the recorder's writer process did not start within {_START_TIMEOUT_S:.0f} s")
-        except (EOFError, OSError):
-            reply = ("error", 0,
-                     f"the recorder's writer process exited at start (exit code {self._proc.exitcode})")
-        if reply[0] != "ok":
-            self._kill_writer()
-            self._set_fault(reply[2])
-            raise RecorderFault(f"recording refused: {reply[2]}")
-        self.writer_priority = reply[2]
-        self._threads = [
-            threading.Thread(target=self._monitor_thread, name="recorder-monitor", daemon=True),
-            threading.Thread(target=self._events_thread, name="recorder-events", daemon=True),
-        ]
+        proc, conn, counters, err, priority = self._spawn(run_target, max(0, samples.head - samples.capacity),
+                                                          self._event_cursor, resume=False)
+        self._proc, self._conn, self._counters = proc, conn, counters
+        if err:
+            self._set_fault(err, writer=True)
+            raise RecorderFault(f"recording refused: {err}")
+        self._writer_started = True
+        self.writer_priority = priority
+        self._monitor = self._monitor_for(conn, self._gen)
+        self._events = threading.Thread(target=self._events_thread, name="recorder-events", daemon=True)
+        self._threads = [self._monitor, self._events]
         for t in self._threads:
             t.start()
 
+    def _spawn(self, target: Target, sample_cursor: int, event_cursor: int, *, resume: bool):
+        """Start a writer process for the run file `target`; waits for its first answer.
+
+        Returns (process, pipe, counters, error, priority): `error` is "" once the process has
+        opened the file, else the reason, the process then being dead and reaped. Holds no lock."""
+        samples, events = self.telemetry.samples, self.telemetry.events
+        ctx = mp.get_context("spawn")
+        counters = ctx.RawArray("q", N_COUNTERS)
+        conn, child = ctx.Pipe(duplex=True)
+        proc = ctx.Process(
+            target=writer_main, name="needle-console-recorder", daemon=True,
+            args=(self.settings, self.telemetry.name, (samples.capacity, events.capacity), child, counters,
+                  target, sample_cursor, event_cursor, self._opener, resume))
+        proc.start()
+        child.close()
+        clock = MonotonicClock()
+        deadline_s = clock.now_s() + _START_TIMEOUT_S
+        try:
+            while True:
+                if conn.poll(0.1):
+                    reply = conn.recv()
+                    break
+                if resume and self._stopping:
+                    reply = ("error", 0, "the recorder is stopping")
+                    break
+                if clock.now_s() >= deadline_s:
+                    reply = ("error", 0, f"the recorder's writer process did not start within "
+                                         f"{_START_TIMEOUT_S:.0f} s")
+                    break
+        except (EOFError, OSError):
+            code = self._reap(proc, 2.0)
+            reply = ("error", 0, "the recorder's writer process exited at start"
+                     + (f" ({_exit_text(code)})" if code is not None else ""))
+        if reply[0] != "ok":
+            self._kill_proc(proc)
+            conn.close()
+            return proc, conn, counters, str(reply[2]), ""
+        return proc, conn, counters, "", str(reply[2])
+
+    def _monitor_for(self, conn, gen: int) -> threading.Thread:
+        return threading.Thread(target=self._monitor_thread, args=(conn, gen), name=f"recorder-monitor-{gen}",
+                                daemon=True)
+
     def stop(self) -> None:
-        """Finish the MCAP files (summary), commit the remaining events and counters, close the store."""
+        """Finish the MCAP files (summary), commit the remaining events and counters, close the store.
+
+        Waits for a `recover` in progress (which gives up starting a writer once stopping)."""
         self._stopping = True
         self._stop.set()
-        for t in self._threads:
-            if t.name == "recorder-events":
+        with self._restart_lock:
+            if self._events is not None:
+                self._events.join(5.0)
+            if self._proc is not None and self._writer_started and self._reap(self._proc) is None:
+                try:
+                    closed = self._request(("stop",))
+                except RecorderFault:
+                    closed = {}
+                for slot, (status, counters) in closed.items():
+                    self._finish_row(slot, status, counters)
+            self._kill_writer()
+            for t in self._threads:
                 t.join(5.0)
-        if self._proc is not None and self._proc.is_alive():
-            try:
-                closed = self._request(("stop",))
-            except RecorderFault:
-                closed = {}
-            for slot, (status, counters) in closed.items():
-                self._finish_row(slot, status, counters)
-        self._kill_writer()
-        for t in self._threads:
-            t.join(5.0)
-        self._threads = []
-        if self.store is not None:
-            try:
-                self._commit_new_events()
-                self.store.end_run(self.run_id, wall_time_s())
-            except StoreError:
-                pass
-            self.store.close()
-            self.store = None
+            self._threads = []
+            self._stopped = True
+            if self.store is not None:
+                try:
+                    with self._events_lock:
+                        self._commit_new_events()
+                    self.store.end_run(self.run_id, wall_time_s())
+                except StoreError:
+                    pass
+                self.store.close()
+                self.store = None
 
     def _kill_writer(self) -> None:
-        if self._proc is not None:
-            self._proc.join(5.0)
-            if self._proc.is_alive():
-                self._proc.kill()
-                self._proc.join(1.0)
+        self._kill_proc(self._proc)
         if self._conn is not None:
             self._conn.close()
+
+    def _kill_proc(self, proc, grace_s: float = _STOP_GRACE_S) -> None:
+        """Wait up to `grace_s` for `proc` to exit, then SIGKILL it; reaped either way (no zombie)."""
+        if proc is None:
+            return
+        if self._reap(proc, grace_s) is None:
+            try:
+                proc.kill()
+            except (OSError, ValueError, AttributeError):
+                pass
+            self._reap(proc, 2.0)
+
+    def _reap(self, proc, timeout_s: float = 0.0) -> int | None:
+        """The exit code of `proc` once it has exited (reaping it), else None; waits up to `timeout_s`.
+
+        Every waitpid goes through `_proc_lock`: two threads polling one child at once could have
+        one of them told "no such child" and take a dead process for a live one."""
+        if proc is None:
+            return None
+        clock = MonotonicClock()
+        deadline_s = clock.now_s() + timeout_s
+        pause = threading.Event()
+        try:
+            if timeout_s > 0:
+                mp_connection.wait([proc.sentinel], timeout_s)  # readable once the process has exited
+            while True:
+                with self._proc_lock:
+                    code = proc.exitcode
+                # The sentinel closes with the child's descriptors, a moment before its exit status
+                # can be collected: poll on until the deadline.
+                if code is not None or clock.now_s() >= deadline_s:
+                    return code
+                pause.wait(0.005)
+        except (ValueError, AttributeError, OSError):  # closed or never started
+            return None
 
     def recover_open(self) -> list[dict]:
         """Finish what a crash or a fault left without summary; returns the rows it handled.
@@ -229,8 +380,8 @@ class Recorder:
         return done
 
     # -- files ----------------------------------------------------------------------------
-    def _register(self, session_id: str | None, trial_index: int | None) -> Target:
-        """A recordings row and the file it names (raises StoreError)."""
+    def _register(self, session_id: str | None, trial_index: int | None, extra: dict | None = None) -> Target:
+        """A recordings row and the file it names (raises StoreError); `extra`: more MCAP metadata."""
         assert self.store is not None
         self._n_files += 1
         stem = f"run{self.run_id:06d}-{self._n_files:03d}"
@@ -242,7 +393,7 @@ class Recorder:
             "configuration": settings_json(self.settings), "run_id": str(self.run_id),
             "recording_id": str(rec_id), "dt_s": repr(self.settings.loop.dt_s),
             "started_wall_s": repr(wall_time_s()), "session_id": session_id or "",
-            "trial_index": "" if trial_index is None else str(trial_index),
+            "trial_index": "" if trial_index is None else str(trial_index), **(extra or {}),
         }
         self._paths[TRIAL if session_id is not None else RUN] = str(path)
         return Target(rec_id, str(path), meta)
@@ -295,6 +446,8 @@ class Recorder:
             try:
                 status, counters = self._request(("close_trial",))
             except RecorderFault:
+                if self._counters is not None:  # what the writer had reported of it, as faulted
+                    self._finish_row(TRIAL, "faulted", slot_counters(self._counters, TRIAL))
                 return
             self._finish_row(TRIAL, status, counters)
 
@@ -303,7 +456,8 @@ class Recorder:
         if not rec_id or self.store is None or self._store_failed:
             return
         try:
-            self.store.update_recording(rec_id, status=status, wall_s=wall_time_s(), detail=self.fault, **counters)
+            self.store.update_recording(rec_id, status=status, wall_s=wall_time_s(), detail=self.fault or None,
+                                        **counters)
         except StoreError:
             self._store_failed = True
 
@@ -327,7 +481,7 @@ class Recorder:
             except (OSError, ValueError, queue.Empty):
                 kind, value = "error", "the recorder's writer process does not answer"
         if kind != "ok":
-            self._set_fault(value)
+            self._set_fault(value, writer=True)
             raise RecorderFault(f"recording refused: {value}")
         return value
 
@@ -346,19 +500,40 @@ class Recorder:
         }
 
     # -- commands -----------------------------------------------------------------------
+    def check_command(self, command: str) -> None:
+        """Raise RecorderFault("recording is faulted: <reason>") if `command` (a loop command kind,
+        backend/runtime/kernel.py CMD_*) must be refused now: any but e-stop and acknowledgement
+        while recording is faulted. The API calls it before sending the command to the loop."""
+        if command in ALWAYS_ALLOWED:
+            return
+        reason = self._fault_reason()
+        if reason:
+            raise RecorderFault(f"recording is faulted: {reason}")
+
     def commit_command(self, role: str, command: str, cmd_id: int, event_seq: int | None, result: str,
                        detail: str = "") -> int:
-        """Commit the audit row and the answering event; returns the audit seq. Raises RecorderFault."""
+        """Commit the audit row and the answering event; returns the audit seq. Raises RecorderFault.
+
+        While recording is faulted a command other than e-stop / acknowledgement is refused:
+        the audit row (and the event) is still committed, marked "refused: recording is faulted",
+        since the loop did act on it, and RecorderFault("recording is faulted: <reason>") says the
+        API must not acknowledge it (see `check_command`, which refuses before the loop acts)."""
         assert self.store is not None
+        refused = "" if command in ALWAYS_ALLOWED else self._fault_reason()
         event = self._event_row(event_seq) if event_seq is not None else None
         if event_seq is not None and event is None:
             detail = (detail + "; " if detail else "") + f"event {event_seq} already left the ring"
+        if refused:
+            detail = (detail + "; " if detail else "") + f"refused: recording is faulted: {refused}"
         try:
-            return self.store.commit_command(self.run_id, wall_time_s(), role, command, cmd_id, result, event, detail)
+            seq = self.store.commit_command(self.run_id, wall_time_s(), role, command, cmd_id, result, event, detail)
         except StoreError as exc:
             self._store_failed = True
             self._set_fault(str(exc))
             raise RecorderFault(f"not recorded: {exc}") from exc
+        if refused:
+            raise RecorderFault(f"recording is faulted: {refused}")
+        return seq
 
     def _event_row(self, seq: int) -> np.void | None:
         ring = self.telemetry.events
@@ -370,11 +545,54 @@ class Recorder:
         return rows[hit[0]] if len(hit) else None
 
     # -- faults -------------------------------------------------------------------------
-    def _set_fault(self, reason: str) -> None:
+    @property
+    def faulted(self) -> bool:
+        """True while recording is not real: a fault is set or the writer process has died."""
+        return bool(self._fault_reason())
+
+    def _fault_reason(self) -> str:
+        return self.health().reason
+
+    def health(self) -> RecorderHealth:
+        """Cheap and non-blocking (a waitpid WNOHANG, which also reaps a dead writer)."""
+        proc = self._proc
+        code = None
+        if self._restarting:
+            writer = "restarting"
+        elif proc is None or self._stopped:
+            writer = "stopped"
+        else:
+            code = self._reap(proc)
+            writer = "alive" if code is None else "dead"
+        reason = self.fault
+        if not reason and writer == "dead" and not self._stopping:
+            # Its monitor thread is about to raise the fault; recording is not real already.
+            reason = f"the recorder's writer process exited ({_exit_text(code)})"
+        pid = 0
+        if proc is not None:
+            try:
+                pid = int(proc.pid or 0)
+            except (ValueError, AttributeError):
+                pid = 0
+        return RecorderHealth(
+            recorder="fault" if reason else "ok", writer=writer, reason=reason, restarts=self.restarts,
+            writer_pid=pid, writer_exit=_exit_text(code) if code is not None else "",
+            unrecorded_since_wall_s=self._fault_wall_s if reason else None, recording_id=self.recording_id,
+            behind=self.behind, recover_error=self._recover_error)
+
+    def _set_fault(self, reason: str, *, writer: bool = False) -> None:
+        """Record a fault; the first one (since start or the last recovery) raises RECORDER_FAULT.
+
+        `writer`: the writer process failed or died (`recover` must replace it)."""
         with self._fault_lock:
+            if writer:
+                self._writer_failed = True
             first = not self.fault
             if first:
                 self.fault = reason
+                self._fault_wall_s = wall_time_s()
+            elif self._watch_faults and not self._late_fault:
+                self._late_fault = reason
         if not first:
             return
         self._alarm(AlarmCode.RECORDER_FAULT)
@@ -388,6 +606,184 @@ class Recorder:
                 except StoreError:
                     self._store_failed = True
 
+    # -- recovery -----------------------------------------------------------------------
+    def recover(self) -> None:
+        """Make recording real again after a fault, or raise RecorderFault with the reason.
+
+        Called from a worker thread (it blocks: fsyncs, commits, a process start) when a
+        supervisor acknowledges the alarm; the acknowledgement must go to the loop only if this
+        returns. No fault: returns at once. Otherwise, in order: the data directory must take an
+        fsynced write of `_PROBE_BYTES` through the recorder's opener and have `_MIN_FREE_BYTES`
+        free; a writer that failed or died is stopped and reaped (its files stay 'faulted' with
+        the reason; an open trial file is finished as faulted and the trial is no longer recorded);
+        the store must commit the pending events and a probe row; a new writer process opens a
+        new run-level file (a new recordings row, metadata `resumed_after`) and continues from
+        where the old one stopped. Then the fault is cleared: the next one raises a new alarm.
+        On any failure (or a new fault meanwhile) the fault stays and RecorderFault says why."""
+        with self._restart_lock:
+            if self._stopping or self.store is None:
+                if not self.fault:
+                    return
+                raise RecorderFault(f"recording still faulted: the recorder is stopped ({self.fault})")
+            h = self.health()
+            if h.ok:
+                return
+            if not self.fault:  # the writer died a moment ago; its monitor had not said so yet
+                self._set_fault(h.reason, writer=True)
+            self._restarting = True
+            try:
+                self._recover()
+            except RecorderFault as exc:
+                self._recover_error = str(exc)
+                raise
+            finally:
+                self._restarting = False
+            self._recover_error = ""
+
+    def _recover(self) -> None:
+        reason = self.fault
+        try:
+            self._probe_disk()
+        except OSError as exc:
+            raise RecorderFault(f"recording still faulted: {self.data_dir / RECORDINGS_DIR} cannot take a "
+                                f"write: {exc}") from exc
+        restart = self._writer_failed or self._reap(self._proc) is not None
+        finishes = self._retire_writer() if restart else []
+        with self._fault_lock:
+            self._watch_faults, self._late_fault = True, ""
+        try:
+            assert self.store is not None
+            target = None
+            try:
+                with self._events_lock:
+                    self._commit_new_events()
+                with self.store.transaction() as cur:  # a commit that must reach the disk now
+                    cur.execute("INSERT OR REPLACE INTO meta VALUES ('recorder_probe_wall_s', ?)",
+                                (repr(wall_time_s()),))
+                for rec_id, status, counters in finishes:
+                    self.store.update_recording(rec_id, status=status, wall_s=wall_time_s(), detail=reason,
+                                                **counters)
+                if restart:
+                    previous = finishes[0][0] if finishes else 0
+                    target = self._register(None, None, {"resumed_after": reason,
+                                                         "previous_recording_id": str(previous)})
+                    self.store.update_recording(target.rec_id, detail=f"resumed after a fault: {reason}")
+            except StoreError as exc:
+                self._store_failed = True
+                raise RecorderFault(f"recording still faulted: the store cannot take a commit: {exc}") from exc
+            self._store_failed = False
+            if target is not None:
+                self._start_writer(target)
+            with self._fault_lock:
+                if self._late_fault:
+                    raise RecorderFault(f"recording still faulted: {self._late_fault}")
+                self.fault = ""
+                self._fault_wall_s = None
+                self.behind = False
+        finally:
+            with self._fault_lock:
+                self._watch_faults = False
+
+    def _probe_disk(self) -> None:
+        """OSError unless the recordings directory has room and takes a write that is fsynced (then removed)."""
+        d = self.data_dir / RECORDINGS_DIR
+        d.mkdir(parents=True, exist_ok=True)
+        st = os.statvfs(d)
+        free = st.f_bavail * st.f_frsize
+        if free < _MIN_FREE_BYTES:
+            raise OSError(errno.ENOSPC, f"only {free / 2**20:.1f} MiB free, recording needs at least "
+                                        f"{_MIN_FREE_BYTES >> 20} MiB")
+        path = d / f".probe-{os.getpid()}.tmp"
+        path.unlink(missing_ok=True)
+        f = (self._opener or _open_new)(path)
+        try:
+            data = memoryview(os.urandom(_PROBE_BYTES))  # incompressible: a real allocation
+            while len(data):
+                n = f.write(data)
+                data = data[n if n else len(data):]
+            f.flush()
+            try:
+                fd = f.fileno()
+            except (AttributeError, OSError, ValueError):
+                fd = None  # an injected file layer without a descriptor
+            if fd is not None:
+                os.fsync(fd)
+        finally:
+            try:
+                f.close()
+            finally:
+                path.unlink(missing_ok=True)
+
+    def _retire_writer(self) -> list[tuple[int, str, dict]]:
+        """Stop and reap the current writer, join its monitor; returns (rec_id, status, counters) of its files.
+
+        The trial (if one was open) is no longer recorded. The rows are updated by the caller once
+        the store is known to work."""
+        with self._lock:
+            proc, conn, counters, monitor = self._proc, self._conn, self._counters, self._monitor
+            trial_open = self._trial is not None
+            self._trial = None
+            self._gen += 1  # from here on the old monitor's reports and the end of its pipe do not count
+            closed: dict = {}
+            if proc is not None and self._writer_started and self._reap(proc) is None:
+                try:
+                    closed = self._request(("stop",))  # finishes or reports its files, then exits
+                except RecorderFault:
+                    closed = {}
+            self._kill_proc(proc)
+            if monitor is not None:
+                monitor.join(_STOP_GRACE_S)
+            if conn is not None and (monitor is None or not monitor.is_alive()):
+                conn.close()  # (a monitor still reading it keeps it: its descriptor must not be reused)
+            finishes = []
+            if counters is not None and self._writer_started:
+                self._resume_from = (int(counters[C_CURSOR]), int(counters[C_EV_CURSOR]))
+                for slot in ((RUN, TRIAL) if trial_open else (RUN,)):
+                    rec_id = int(counters[counter_index(slot, F_REC_ID)])
+                    if rec_id:
+                        status, got = closed.get(slot) or ("faulted", slot_counters(counters, slot))
+                        finishes.append((rec_id, status, got))
+            self._writer_started = False
+            return finishes
+
+    def _start_writer(self, target: Target) -> None:
+        """Start a writer for `target` resuming the run and install it (pipe, counters, monitor)."""
+        samples, events = self.telemetry.samples, self.telemetry.events
+        s0, e0 = self._resume_from or (samples.head, events.head)
+        proc, conn, counters, err, priority = self._spawn(target, s0, e0, resume=True)
+        if err:
+            with self._lock:
+                self._proc, self._counters = proc, counters  # health: dead, with its exit
+            # A file that was never created is not for the next start to finish.
+            status = "faulted" if os.path.exists(target.path) else "unrecoverable"
+            try:
+                self.store.update_recording(target.rec_id, status=status, wall_s=wall_time_s(),
+                                            detail=f"the recorder's writer process did not start: {err}")
+            except StoreError:
+                self._store_failed = True
+            raise RecorderFault(f"recording still faulted: the recorder's writer process did not start: {err}")
+        with self._lock, self._req_lock:
+            self._proc, self._conn, self._counters = proc, conn, counters
+            self._writer_started = True
+            self._resume_from = None
+            self.writer_priority = priority
+            self.restarts += 1
+            with self._fault_lock:
+                self._writer_failed = False
+            self._monitor = self._monitor_for(conn, self._gen)
+            self._threads = [t for t in (self._monitor, self._events) if t is not None]
+            self._monitor.start()
+
+    def raise_alarm_if_faulted(self) -> bool:
+        """Raise RECORDER_FAULT again if recording is faulted now; True if it did.
+
+        For the API after an acknowledgement: a fault that arrived between `recover` returning and
+        the loop taking the acknowledgement had its alarm acknowledged away with the old one."""
+        if not self.faulted:
+            return False
+        self._alarm(AlarmCode.RECORDER_FAULT)
+        return True
+
     def _alarm(self, code: AlarmCode) -> None:
         try:
             self._raise_alarm(code)
@@ -400,30 +796,42 @@ class Recorder:
         self.behind = behind
 
     # -- threads ------------------------------------------------------------------------
-    def _monitor_thread(self) -> None:
-        """The only reader of the writer's pipe: answers go to `_request`, reports are acted on."""
+    def _monitor_thread(self, conn=None, gen: int | None = None) -> None:
+        """The only reader of one writer's pipe: answers go to `_request`, reports are acted on.
+
+        Ends with the pipe (the writer exited). Once its writer is retired (`gen` is no longer
+        the current generation) only answers are passed on: the retiring `stop` request's."""
+        conn = self._conn if conn is None else conn
+        gen = self._gen if gen is None else gen
         while True:
             try:
-                msg = self._conn.recv()
+                msg = conn.recv()
             except (EOFError, OSError):
-                if not self._stopping:
-                    self._set_fault("the recorder's writer process exited")
+                if not self._stopping and gen == self._gen:
+                    code = self._reap(self._proc, 2.0)  # no zombie; and the reason says how it ended
+                    self._set_fault("the recorder's writer process exited"
+                                    + (f" ({_exit_text(code)})" if code is not None else ""), writer=True)
                 return
             if msg[0] in ("ok", "error"):
                 self._replies.put(msg)
+            elif gen != self._gen:
+                continue
             elif msg[0] == "fault":
-                self._set_fault(msg[1])
+                self._set_fault(msg[1], writer=True)
             elif msg[0] == "behind":
                 self._note_behind(bool(msg[1]))
 
     def _commit_new_events(self) -> None:
+        """New event rows to the store (caller holds `_events_lock`). The cursor moves only once
+        they are committed: a failed commit is retried with them (StoreError propagates)."""
         if self.store is None:
             return
-        rows, self._event_cursor, lost = self.telemetry.events.read(self._event_cursor)
+        rows, cursor, lost = self.telemetry.events.read(self._event_cursor)
         if lost:
             self._note_behind(True)
         if len(rows):
             self.store.add_events(self.run_id, rows)
+        self._event_cursor = cursor
 
     def _commit_status(self) -> None:
         c = self._counters
@@ -437,15 +845,28 @@ class Recorder:
     def _events_thread(self) -> None:
         clock = MonotonicClock()
         next_status = clock.now_s() + _STATUS_PERIOD_S
+        next_try = 0.0
         while not self._stop.wait(_EVENTS_PERIOD_S):
+            if self._store_failed and clock.now_s() < next_try:
+                continue  # a failed store is retried once a second, not 50 times
             try:
-                self._commit_new_events()
+                with self._events_lock:
+                    self._commit_new_events()
                 if clock.now_s() >= next_status:
                     next_status = clock.now_s() + _STATUS_PERIOD_S
                     self._commit_status()
             except StoreError as exc:
                 self._store_failed = True
+                next_try = clock.now_s() + _STORE_RETRY_S
                 self._set_fault(str(exc))
+
+
+def _exit_text(code: int) -> str:
+    return f"killed by signal {-code}" if code < 0 else f"exit code {code}"
+
+
+def _open_new(path: Path) -> IO[bytes]:
+    return open(path, "xb", buffering=0)
 
 
 def _safe(text: str) -> str:

@@ -130,9 +130,18 @@ def live_settings(path: str | Path, base: Settings) -> Settings:
     if len(data.samples) == 0:
         raise RecordingFormatError(f"{path}: the recording holds no samples")
     text = data.metadata.get("configuration", "")
-    rec = settings_from_json(text) if text and text != "{}" else base
-    return dataclasses.replace(rec, api=base.api, plant=f"replay:{path}",
+    # Only the physics sections come from the file (a recording is data, not configuration of
+    # this host): the loop keeps this run's rings, trace, CPU and start-up, with the recorded rate.
+    keep = (*REPLAY_PHYSICS_SECTIONS, "loop.rate_hz")
+    rec = settings_from_json(text, keep=keep) if text and text != "{}" else base
+    loop = dataclasses.replace(base.loop, rate_hz=rec.loop.rate_hz)
+    return dataclasses.replace(base, **{name: getattr(rec, name) for name in REPLAY_PHYSICS_SECTIONS},
+                               loop=loop, plant=f"replay:{path}",
                                recording=dataclasses.replace(base.recording, enabled=False)).validate()
+
+
+# Settings sections a replay takes from the recording; everything else is this run's.
+REPLAY_PHYSICS_SECTIONS = ("tissue", "device", "hand", "operator", "controller", "safety")
 
 
 def per_phase_errors(rows: np.ndarray) -> dict[str, dict[str, dict[str, float]]]:

@@ -144,14 +144,16 @@ def settings_json(settings: Any) -> str:
     d = dataclasses.asdict(settings)
     api = d.get("api", {})
     for key in list(api):
-        if key.endswith("token"):
-            api[key] = ""
+        if key.endswith(("token", "secret")):
+            del api[key]  # they grant control: not even their names' values belong in a recording
     return json.dumps(d, sort_keys=True)
 
 
-def settings_from_json(text: str, tokens: str = "replay-token-not-for-control") -> Any:
+def settings_from_json(text: str, tokens: str = "replay-token-not-for-control",
+                       keep: tuple[str, ...] | None = None) -> Any:
     """Rebuild Settings from `settings_json` output (fields unknown here are ignored, missing
-    ones take their defaults); the removed tokens are replaced by `tokens`."""
+    ones take their defaults); the removed tokens are replaced by `tokens`. `keep` names the
+    only sections (`tissue`) or fields (`loop.rate_hz`) taken from `text`; None = all."""
     import dataclasses
     import typing
 
@@ -176,8 +178,19 @@ def settings_from_json(text: str, tokens: str = "replay-token-not-for-control") 
         return cls(**kw)
 
     raw = json.loads(text)
-    api = raw.setdefault("api", {})
-    api["supervisor_token"] = api["operator_token"] = tokens
+    if keep is not None:
+        kept: dict = {}
+        for name in keep:
+            section, _, fld = name.partition(".")
+            if section in raw and fld and isinstance(raw[section], dict) and fld in raw[section]:
+                kept.setdefault(section, {})[fld] = raw[section][fld]
+            elif section in raw and not fld:
+                kept[section] = raw[section]
+        raw = kept
+    # The recorded API section is that host's (ports, names, TLS files): never taken; the
+    # placeholders only satisfy validation and grant nothing (no server runs on them).
+    raw["api"] = {f"{role}_token": f"{tokens}-{role}" for role in ("supervisor", "operator", "observer")}
+    raw["api"]["console_secret"] = f"{tokens}-console"
     return build(Settings, raw).validate()
 
 

@@ -25,11 +25,17 @@ Protocol over one duplex Pipe (the API-side `Recorder` is the other end):
   ("close_trial", n) -> ("ok", n, (status, counters)) | ("error", n, reason);
   ("stop", n) -> ("ok", n, {slot: (status, counters)}), then the process exits.
 - reports, unsolicited: ("fault", reason) once, at the first I/O error (every file is then
-  abandoned without summary: recovery finishes them at the next start); ("behind", flag)
+  abandoned without summary: recovery finishes them at the next start; nothing more is read
+  from the rings, so the cursors stay at the first row no file took); ("behind", flag)
   when the backlog crosses `behind_fraction` of the sample ring or rows were overwritten
   unread, and again when it has caught up.
 Counters for the API's status (shared int64 array, this process writes, the API reads):
 see the C_* indices. The process exits when its parent dies (after finishing its files).
+
+A writer started by the API's `Recorder.recover` (after a dead or faulted predecessor) is told to
+`resume`: it continues from the cursors where its predecessor stopped, so the rows that writer
+never wrote and that are still in the rings go into the new run file (those the rings already
+overwrote are counted in C_LOST, and that backlog does not count as falling behind).
 """
 
 from __future__ import annotations
@@ -55,13 +61,15 @@ WRITER_NICE = -5  # the loop's fallback is -10
 BATCH_ROWS = 2500  # rows read per ring copy when catching up (0.5 s of samples)
 BACKFILL_ROWS = 5000  # how far back (1 s at 5 kHz) a trial file takes rows from before its opening
 
-# Shared counters: ring cursor, rows lost, behind flag, then per slot
-# (samples, events, first sample seq, last sample seq, recording id); -1 = none.
+# Shared counters: sample ring cursor, rows lost, behind flag, then per slot
+# (samples, events, first sample seq, last sample seq, recording id); -1 = none; then the
+# event ring cursor. The cursors are the first row not yet in a file (they stop at a fault).
 # (A fault travels as the ("fault", reason) report, not as a counter.)
 C_CURSOR, C_LOST, C_BEHIND = 0, 1, 2
 _SLOT_BASE, _SLOT_FIELDS = 3, 5
 F_SAMPLES, F_EVENTS, F_FIRST, F_LAST, F_REC_ID = range(_SLOT_FIELDS)
-N_COUNTERS = _SLOT_BASE + _SLOT_FIELDS * len(SLOTS)
+C_EV_CURSOR = _SLOT_BASE + _SLOT_FIELDS * len(SLOTS)
+N_COUNTERS = C_EV_CURSOR + 1
 
 
 def counter_index(slot: int, field: int) -> int:
@@ -108,11 +116,28 @@ class RingWriter:
         self.episodes = 0  # times `behind` was entered (a pump may enter and leave it at once)
         self.lock = threading.Lock()  # the fsync thread reads `writers`
         self._opened: set[int] = set()  # slots whose file is open or was abandoned at a fault
+        self._catching_up = False  # the next pump takes a predecessor's backlog (see `resume`)
         for i in range(N_COUNTERS):
             counters[i] = 0
         for slot in SLOTS:
             self._reset(slot, 0)
         counters[C_CURSOR] = sample_cursor
+        counters[C_EV_CURSOR] = event_cursor
+
+    def resume(self, sample_cursor: int, event_cursor: int) -> None:
+        """After `open(RUN)` of a writer that replaces a dead or faulted one: continue from that
+        writer's cursors (the first rows it did not write). Rows the rings overwrote since are
+        counted in C_LOST; a quarter of each ring is left as margin so the catch-up itself does not
+        lose rows, and the catch-up backlog does not count as falling behind."""
+        with self.lock:
+            ring, events = self.tele.samples, self.tele.events
+            s0 = max(sample_cursor, ring.head - ring.capacity + ring.capacity // 4)
+            e0 = max(event_cursor, events.head - events.capacity + events.capacity // 4)
+            c = self.counters
+            self.sample_cursor, self.event_cursor = s0, e0
+            self.behind, self.episodes, self._catching_up = False, 0, True
+            c[C_LOST] = s0 - sample_cursor
+            c[C_CURSOR], c[C_EV_CURSOR], c[C_BEHIND] = s0, e0, 0
 
     def _reset(self, slot: int, rec_id: int) -> None:
         c = self.counters
@@ -203,7 +228,8 @@ class RingWriter:
         c = self.counters
         if topic == EVENTS_TOPIC:
             self._write(lambda: w.write(EVENTS_TOPIC, rows))
-            c[counter_index(slot, F_EVENTS)] += len(rows)
+            if not self.fault:
+                c[counter_index(slot, F_EVENTS)] += len(rows)
             return
         self._write(lambda: (w.write(SAMPLES_TOPIC, rows), w.flush()))
         if not self.fault:
@@ -224,24 +250,35 @@ class RingWriter:
         self._put(slot, SAMPLES_TOPIC, rows[rows["t_s"] >= from_t_s])
 
     def _pump(self) -> None:
-        """Everything the rings hold past our cursors into the active file, one flushed chunk per batch."""
+        """Everything the rings hold past our cursors into the active file, one flushed chunk per batch.
+
+        After a fault nothing is read: the cursors (C_CURSOR, C_EV_CURSOR) stay at the first rows
+        no file took, where a writer that replaces this one resumes."""
+        if self.fault:
+            return
         ring = self.tele.samples
         c = self.counters
         slot = self.active
-        if ring.head - self.sample_cursor > self.cfg.behind_fraction * ring.capacity:
+        catching_up, self._catching_up = self._catching_up, False
+        if not catching_up and ring.head - self.sample_cursor > self.cfg.behind_fraction * ring.capacity:
             self._set_behind()
-        ev, self.event_cursor, lost_total = self.tele.events.read(self.event_cursor)
+        ev, ev_cursor, lost_total = self.tele.events.read(self.event_cursor)
         self._put(slot, EVENTS_TOPIC, ev)
+        if self.fault:
+            return
+        self.event_cursor = c[C_EV_CURSOR] = ev_cursor
         while True:
-            rows, self.sample_cursor, lost = ring.read(self.sample_cursor, BATCH_ROWS)
+            rows, cursor, lost = ring.read(self.sample_cursor, BATCH_ROWS)
+            self._put(slot, SAMPLES_TOPIC, rows)
+            if self.fault:
+                return  # this batch is not in a file: the cursor stays at its start
+            self.sample_cursor = c[C_CURSOR] = cursor
             lost_total += lost
             c[C_LOST] += lost
-            self._put(slot, SAMPLES_TOPIC, rows)
             if len(rows) < BATCH_ROWS:
                 break
         if len(ev) and self.writers[slot] is not None:
             self._write(self.writers[slot].flush)
-        c[C_CURSOR] = self.sample_cursor
         if lost_total:
             self._set_behind()
         elif self.behind and ring.head - self.sample_cursor < 0.1 * ring.capacity:
@@ -291,10 +328,12 @@ def _fsync_loop(core: RingWriter, period_s: float, stop: threading.Event) -> Non
 
 
 def writer_main(settings: Settings, shm_name: str, capacities: tuple[int, int], conn, counters, run_target: Target,
-                sample_cursor: int, event_cursor: int, opener: Callable[..., IO[bytes]] | None = None) -> None:
+                sample_cursor: int, event_cursor: int, opener: Callable[..., IO[bytes]] | None = None,
+                resume: bool = False) -> None:
     """Entry point of the writer process (spawned by backend/recording/recorder.py).
 
-    `capacities`: (sample ring, event ring) rows of the shared memory `shm_name`."""
+    `capacities`: (sample ring, event ring) rows of the shared memory `shm_name`. `resume`: the
+    cursors are where a dead or faulted predecessor stopped (see `RingWriter.resume`)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the API owns shutdown, as for the loop
     parent = os.getppid()
     cfg = settings.recording
@@ -308,6 +347,8 @@ def writer_main(settings: Settings, shm_name: str, capacities: tuple[int, int], 
         except OSError as exc:
             conn.send(("error", 0, str(exc)))
             return
+        if resume:
+            core.resume(sample_cursor, event_cursor)
         conn.send(("ok", 0, priority))
         threading.Thread(target=_fsync_loop, args=(core, cfg.fsync_period_s, stop), name="recorder-fsync",
                          daemon=True).start()

@@ -17,7 +17,7 @@ import numpy as np
 from backend.config import ConfigError, Settings
 from backend.control.admittance import AdmittanceController
 from backend.control.safety import SafetySupervisor, SafetyTransitionError
-from backend.control.stability import StabilityError, make_guard, max_stable_alpha
+from backend.control.stability import GAIN_FIELDS, StabilityError, verified_limits
 from backend.estimation.detectors import InsertionDetector
 from backend.estimation.friction import EstimatorConfig, FrictionEstimator
 from backend.plant.base import CLOCK_DEVICE, DRIVE_ENABLED, Plant
@@ -27,21 +27,31 @@ from backend.runtime import compiled
 from backend.runtime.compiled import KC_CMD, KC_EVSEQ, KC_N, KC_PHASE, KC_PRESSES
 from backend.runtime.ring import Ring
 from backend.types import (
-    ALARM_PRIORITY, N_RD, RD_DEPTH, RD_POS, RD_T, AlarmCode, Command, EventKind, FeedbackMode, Reading,
-    RejectReason, SafetyState, reading_to_rd,
+    ALARM_PRIORITY, ALPHA_BOUNDS, GAIN_BOUNDS, MANUAL_DEADMAN_S, N_RD, RD_DEPTH, RD_POS, RD_T, AlarmCode, Command,
+    EventKind, FeedbackMode, OperatorCode, Reading, RejectReason, SafetyState, reading_to_rd,
 )
 
 COMPILED_POLICIES = (PathOperator, VirtualOperator)  # operators Kernel.run advances in compiled code
 
-# Command kinds sent through the loop's queue as (kind, cmd_id, value_a, value_b).
+# Command kinds sent through the loop's queue as (kind, cmd_id, value_a, value_b, *more).
 CMD_PRESS = "press"
-CMD_CONTROL = "control"  # value_a = FeedbackMode, value_b = alpha, then optional GAIN_FIELDS values (NaN = unchanged)
-GAIN_FIELDS = ("k_if_m_per_n_s", "k_pf_m_per_n", "k_a_n_per_m")  # ControllerConfig fields, in this order
+# value_a = FeedbackMode, value_b = alpha, then optional more = (k_if, k_pf, k_a[, alpha_limit]):
+# GAIN_FIELDS values (NaN = unchanged) and the verified stability limit for that gain set in
+# that mode (backend/control/stability.py `checked_control` computes all four, outside the loop).
+# The kernel runs no stability computation: it checks the mode, ALPHA_BOUNDS, GAIN_BOUNDS, and
+# alpha <= the limit: the carried one (which needs the complete gain set, no NaN), else the one
+# verified for the gains in use (computed at construction for the configured gains, or carried
+# by the command that set them). A gain change without a carried limit is REJECTED UNVERIFIED;
+# alpha above the limit REJECTED UNSTABLE (event value = the limit).
+CMD_CONTROL = "control"
 MODE_VALUES = frozenset(int(m) for m in FeedbackMode)
 CMD_ESTOP = "estop"
 CMD_ACK = "ack"
 CMD_ALARM = "alarm"  # value_a = AlarmCode raised outside the loop (recorder faults) -> safe state
-CMD_OPERATOR = "operator"  # value_a = intended hand velocity (m/s) for the manual operator policy
+# value_a = intended hand velocity (m/s) for the manual operator policy. Deadman: a non-zero
+# velocity holds for MANUAL_DEADMAN_S of loop time; without a new CMD_OPERATOR by then it goes
+# to 0 and an OPERATOR event with code OperatorCode.DEADMAN (value 0.0, cmd_id 0) says so.
+CMD_OPERATOR = "operator"
 # value_a = membrane depth below the surface (m), value_b = membrane thickness (m): the simulated
 # phantom for a trial condition; answered by EventKind.PHANTOM, or REJECTED (NOT_SIMULATED) on other plants.
 CMD_PHANTOM = "phantom"
@@ -61,8 +71,20 @@ class Kernel:
         self.events = events
         self.safety = SafetySupervisor(settings.safety, settings.device, self.dt_s)
         self.ctrl = AdmittanceController(settings.controller, settings.safety)
-        self.guard = make_guard(settings)
-        self.ctrl_cfg = settings.controller  # the gains in use (changed by CMD_CONTROL), for the guard
+        self.ctrl_cfg = settings.controller  # the gains in use (changed by CMD_CONTROL)
+        # Stability limits (FeedbackMode value -> largest stable alpha) verified for the gains in
+        # use: computed here for the configured gains (before any loop starts; ~10 ms, cached),
+        # afterwards only what control commands carry. The loop never computes one.
+        try:
+            self._configured_limits = verified_limits(settings, settings.controller)
+        except StabilityError:
+            self._configured_limits = {}  # nothing verified: every control command must carry its limit
+        self.alpha_limits = dict(self._configured_limits)
+        # Manual operator deadman (samples left until the hand's intended velocity goes to 0; 0 = off).
+        self.deadman_steps = max(1, int(round(MANUAL_DEADMAN_S / self.dt_s)))
+        self._deadman_left = 0
+        self.command_errors = 0  # commands that raised while being applied (answered REJECTED INTERNAL)
+        self.last_command_error = ""
         self.detector = InsertionDetector()
         self.estimator = FrictionEstimator(estimator or EstimatorConfig(), self.dt_s)
         self.cmd = Command(0.0)  # what a Python plant is given; the compiled step keeps kc[KC_CMD]
@@ -156,6 +178,15 @@ class Kernel:
                 self.rd, s.p, s.s, c.p, c.s, d.p, d.s, e.p, e.s, self.kc,
                 samples.rows, samples.head_array, events.rows, events.head_array, lag_s, dt)
             p.write(float(self.kc[KC_CMD]))
+        if self._deadman_left:  # counted in samples (loop time), never on a clock
+            self._deadman_left -= 1
+            if not self._deadman_left:
+                self._deadman_expired()
+
+    def _deadman_expired(self) -> None:
+        """No CMD_OPERATOR for MANUAL_DEADMAN_S while the manual hand moved: it stops."""
+        self.plant.set_operator_velocity(0.0)
+        self.emit(EventKind.OPERATOR, OperatorCode.DEADMAN, 0.0, 0)
 
     def _device_status(self, p: Plant, r: Reading) -> None:
         """What a device plant reported with this reading: a fault to latch (category 0), a warning
@@ -203,38 +234,27 @@ class Kernel:
         return ran
 
     def apply(self, kind: str, cmd_id: int, value_a: float = 0.0, value_b: float = 0.0, *more: float) -> None:
-        """Apply one command between samples; every command answers with an event carrying cmd_id."""
+        """Apply one command between samples; every command answers with an event carrying cmd_id.
+
+        Whatever goes wrong while applying it (a bad value that slipped past the checks, a plant
+        that raises) answers REJECTED INTERNAL for that cmd_id: the loop never dies of a command.
+        """
+        try:
+            self._apply(kind, cmd_id, value_a, value_b, *more)
+        except Exception as exc:  # noqa: BLE001 - the loop must keep running whatever a command does
+            self.command_errors += 1
+            self.last_command_error = f"{kind!r}: {type(exc).__name__}: {exc}"[:500]
+            try:
+                cid = int(cmd_id)
+            except (TypeError, ValueError, OverflowError):
+                cid = 0
+            self.emit(EventKind.REJECTED, RejectReason.INTERNAL, 0.0, cid if -(1 << 63) <= cid < (1 << 63) else 0)
+
+    def _apply(self, kind: str, cmd_id: int, value_a: float = 0.0, value_b: float = 0.0, *more: float) -> None:
         if kind == CMD_PRESS:
             compiled.press(self.events.rows, self.events.head_array, self.kc, self.rd, int(cmd_id))
         elif kind == CMD_CONTROL:
-            alpha = float(value_b)
-            if not (math.isfinite(alpha) and 1.0 <= alpha <= 40.0) or int(value_a) not in MODE_VALUES:
-                self.emit(EventKind.REJECTED, RejectReason.INVALID_VALUE, 0.0, cmd_id)
-                return
-            gains = {}
-            for f, v in zip(GAIN_FIELDS, more):
-                v = float(v)
-                if v != v:
-                    continue  # NaN: keep this gain
-                if not (math.isfinite(v) and (v >= 0.0 if f == "k_pf_m_per_n" else v > 0.0)):
-                    self.emit(EventKind.REJECTED, RejectReason.INVALID_VALUE, 0.0, cmd_id)
-                    return
-                gains[f] = v
-            cfg = dataclasses.replace(self.ctrl_cfg, **gains) if gains else self.ctrl_cfg
-            r = self.reading
-            mode = FeedbackMode(int(value_a))
-            try:  # the API checks first (422); this keeps the loop safe against any other sender
-                self.guard.check(cfg, mode, alpha)
-            except StabilityError:
-                limit = max_stable_alpha(self.guard.model, cfg, mode)
-                self.emit(EventKind.REJECTED, RejectReason.UNSTABLE, limit or 0.0, cmd_id)
-                return
-            if gains:  # bumpless: x_d and F_a kept across the gain change
-                self.ctrl.set_gains(cfg.k_if_m_per_n_s, cfg.k_pf_m_per_n, cfg.k_a_n_per_m,
-                                    r.hand_force_n, r.tip_force_n, r.shaft_force_n, r.pos_m)
-                self.ctrl_cfg = cfg
-            self.ctrl.set_params(mode, alpha, r.hand_force_n, r.tip_force_n, r.shaft_force_n)
-            self.emit(EventKind.CONTROL, mode, alpha, cmd_id)
+            self._apply_control(cmd_id, value_a, value_b, more)
         elif kind == CMD_ESTOP:
             self.safety.estop()
             self.emit(EventKind.ESTOP, AlarmCode.ESTOP, ALARM_PRIORITY[AlarmCode.ESTOP], cmd_id)
@@ -274,7 +294,8 @@ class Kernel:
             except ValueError:
                 self.emit(EventKind.REJECTED, RejectReason.NOT_MANUAL, 0.0, cmd_id)
                 return
-            self.emit(EventKind.OPERATOR, 0, vel, cmd_id)
+            self._deadman_left = self.deadman_steps if vel != 0.0 else 0  # re-armed by every command
+            self.emit(EventKind.OPERATOR, OperatorCode.SET, vel, cmd_id)
         elif kind == CMD_PHANTOM:
             if not self.caps.can_swap_phantom:
                 self.emit(EventKind.REJECTED, RejectReason.NOT_SIMULATED, 0.0, cmd_id)
@@ -287,3 +308,53 @@ class Kernel:
             self.emit(EventKind.PHANTOM, 0, float(value_a), cmd_id)
         else:
             self.emit(EventKind.REJECTED, RejectReason.UNKNOWN_COMMAND, 0.0, cmd_id)
+
+    def _apply_control(self, cmd_id: int, value_a: float, value_b: float, more: tuple) -> None:
+        """CMD_CONTROL: cheap checks only (no eigenvalue problem in the loop; see CMD_CONTROL)."""
+        mode_v, alpha = float(value_a), float(value_b)
+        if mode_v not in MODE_VALUES or not ALPHA_BOUNDS.contains(alpha) or len(more) > len(GAIN_FIELDS) + 1:
+            self.emit(EventKind.REJECTED, RejectReason.INVALID_VALUE, 0.0, cmd_id)
+            return
+        gains = {}
+        for f, v in zip(GAIN_FIELDS, more):
+            v = float(v)
+            if v != v:
+                continue  # NaN: keep this gain
+            if not GAIN_BOUNDS[f].contains(v):
+                self.emit(EventKind.REJECTED, RejectReason.INVALID_VALUE, 0.0, cmd_id)
+                return
+            gains[f] = v
+        mode = int(mode_v)
+        cfg = dataclasses.replace(self.ctrl_cfg, **gains) if gains else self.ctrl_cfg
+        changed = any(getattr(cfg, f) != getattr(self.ctrl_cfg, f) for f in gains)
+        conf = self.settings.controller
+        configured = all(getattr(cfg, f) == getattr(conf, f) for f in GAIN_FIELDS)  # the configured gains
+        # What is already verified for the resulting gain set (they change only with a carried limit).
+        known = self.alpha_limits if not changed else self._configured_limits if configured else {}
+        if len(more) > len(GAIN_FIELDS):  # the limit verified (outside the loop) for exactly this gain set
+            limit = float(more[len(GAIN_FIELDS)])
+            if len(gains) != len(GAIN_FIELDS) or not (0.0 <= limit <= ALPHA_BOUNDS.high):
+                self.emit(EventKind.REJECTED, RejectReason.INVALID_VALUE, 0.0, cmd_id)
+                return
+            limit = min(limit, known.get(mode, limit))  # never loosen a limit already verified for these gains
+        elif changed:  # new gains and nothing verified for them
+            self.emit(EventKind.REJECTED, RejectReason.UNVERIFIED, 0.0, cmd_id)
+            return
+        else:  # the gains in use: the limit verified for them, if any
+            limit = known.get(mode)
+            if limit is None:
+                self.emit(EventKind.REJECTED, RejectReason.UNVERIFIED, 0.0, cmd_id)
+                return
+        if alpha > limit:
+            self.emit(EventKind.REJECTED, RejectReason.UNSTABLE, limit, cmd_id)
+            return
+        r = self.reading
+        fmode = FeedbackMode(mode)
+        if changed:  # bumpless: x_d and F_a kept across the gain change
+            self.ctrl.set_gains(cfg.k_if_m_per_n_s, cfg.k_pf_m_per_n, cfg.k_a_n_per_m,
+                                r.hand_force_n, r.tip_force_n, r.shaft_force_n, r.pos_m)
+            self.ctrl_cfg = cfg
+            self.alpha_limits = dict(known)  # a copy: the configured table stays as computed
+        self.alpha_limits[mode] = limit
+        self.ctrl.set_params(fmode, alpha, r.hand_force_n, r.tip_force_n, r.shaft_force_n)
+        self.emit(EventKind.CONTROL, fmode, alpha, cmd_id)

@@ -30,7 +30,7 @@ from backend.config import LoopConfig, Settings
 from backend.plant import make_plant
 from backend.plant.base import CLOCK_DEVICE, PlantError
 from backend.plant.replay import ReplayEnd
-from backend.runtime.kernel import Kernel
+from backend.runtime.kernel import CMD_ALARM, Kernel
 from backend.runtime.pacing import BehindTracker, Pacer, PacingError, WakeTrace
 from backend.runtime.priority import raise_priority
 from backend.runtime.ring import Ring, Stat, Telemetry
@@ -53,10 +53,20 @@ CMD_STOP = "stop"
 CMD_REPLAY = "replay"
 # A replay is a display: it never owes more than this much wall time of steps (backend/runtime/pacing.py).
 REPLAY_MAX_BACKLOG_S = 0.05
+# Commands: at most COMMAND_BUDGET are applied per wake (the rest wait, in order, for the next
+# wake: at the default 0.2 ms wake period that is still 40 000 commands/s), so a burst cannot
+# hold up the next samples; the queue holds at most COMMAND_QUEUE_SIZE (LoopProcess.send raises
+# CommandQueueFull beyond that, which the API answers with 503).
+COMMAND_BUDGET = 8
+COMMAND_QUEUE_SIZE = 64
 
 
 class LoopStartError(RuntimeError):
     """The loop process did not come up."""
+
+
+class CommandQueueFull(RuntimeError):
+    """The loop's command queue holds COMMAND_QUEUE_SIZE commands already: the command was not sent."""
 
 
 def _percentiles(values: np.ndarray, scratch: np.ndarray) -> tuple[float, float]:
@@ -383,20 +393,16 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
             t_stepped = now_fn()
             # Commands apply between samples, in arrival order: after this wake's steps, so the
             # queue poll (a lock and a syscall) is not between the wake and the step it is for.
-            n_commands = 0
-            while True:
-                try:
-                    cmd = commands.get_nowait()
-                except queue.Empty:
-                    break
-                n_commands += 1
-                last_command = cmd[0]
-                if cmd[0] == CMD_STOP:
+            errors = kernel.command_errors
+            n_commands, kind, stop = apply_commands(kernel, commands, COMMAND_BUDGET, pacer if replay else None,
+                                                    now_fn, steps, ended)
+            if n_commands:
+                last_command = kind
+                if kernel.command_errors != errors:  # rare: a command raised (answered REJECTED INTERNAL)
+                    print(f"needle-console: warning: command refused after an error: {kernel.last_command_error}",
+                          file=sys.stderr, flush=True)
+                if stop:
                     return
-                if cmd[0] == CMD_REPLAY and replay:
-                    _apply_replay(kernel, pacer, cmd, now_fn(), steps, ended)
-                    continue
-                kernel.apply(*cmd)
             t_commanded = now_fn() if tracing else 0.0
             # Bookkeeping runs right after a batch: the next wake is the furthest away then.
             if now >= next_stats:
@@ -430,6 +436,43 @@ def run_loop(settings: Settings, shm_name: str, commands: "mp.Queue", ready: "mp
                 os.close(sched_fd)
         plant.close()
         tele.close()
+
+
+def apply_commands(kernel: Kernel, commands, budget: int = COMMAND_BUDGET, pacer: Pacer | None = None,
+                   now_fn=None, steps: int = 0, ended: bool = False) -> tuple[int, str, bool]:
+    """Take up to `budget` commands from `commands` (a queue: get_nowait) and apply them between
+    samples, in arrival order; the rest wait in the queue for the next wake. CMD_STOP stops at
+    once (the commands behind it are not taken); CMD_REPLAY goes to `_apply_replay` when
+    `pacer` is given (a replay run: `now_fn` its clock, `steps`/`ended` the loop's), to the
+    kernel otherwise (which refuses it). A malformed entry, or a replay command that raises, is
+    answered REJECTED like any command the kernel cannot apply (Kernel.apply): nothing a command
+    does stops the loop. Returns (commands taken, kind of the last one, stop requested)."""
+    n = 0
+    kind = ""
+    while n < budget:
+        try:
+            cmd = commands.get_nowait()
+        except queue.Empty:
+            break
+        n += 1
+        if type(cmd) is not tuple or len(cmd) < 2:
+            kind = "?"
+            kernel.emit(EventKind.REJECTED, RejectReason.UNKNOWN_COMMAND, 0.0, 0)
+            continue
+        kind = cmd[0] if type(cmd[0]) is str else "?"
+        if kind == CMD_STOP:
+            return n, kind, True
+        if kind == CMD_REPLAY and pacer is not None:
+            try:
+                _apply_replay(kernel, pacer, cmd, now_fn(), steps, ended)
+            except Exception as exc:  # noqa: BLE001 - as Kernel.apply: refused, the loop keeps running
+                kernel.command_errors += 1
+                kernel.last_command_error = f"{kind!r}: {type(exc).__name__}: {exc}"[:500]
+                cid = cmd[1] if type(cmd[1]) is int and -(1 << 63) <= cmd[1] < (1 << 63) else 0
+                kernel.emit(EventKind.REJECTED, RejectReason.INTERNAL, 0.0, cid)
+            continue
+        kernel.apply(*cmd)
+    return n, kind, False
 
 
 def _apply_replay(kernel: Kernel, pacer: Pacer, cmd: tuple, now_s: float, steps: int, ended: bool) -> None:
@@ -480,7 +523,7 @@ class LoopProcess:
         cfg = settings.loop
         self.telemetry = Telemetry.create(cfg.ring_samples, cfg.ring_events)
         ctx = mp.get_context("spawn")
-        self._commands = ctx.Queue()
+        self._commands = ctx.Queue(COMMAND_QUEUE_SIZE)
         self._ready = ctx.Event()
         self._proc = ctx.Process(
             target=run_loop,
@@ -503,7 +546,20 @@ class LoopProcess:
                 raise LoopStartError(f"loop process did not start within {timeout_s:.0f} s")
 
     def send(self, kind: str, cmd_id: int, value_a: float = 0.0, value_b: float = 0.0, *more: float) -> None:
-        self._commands.put((kind, cmd_id, value_a, value_b, *more))
+        """Queue one command (never blocks); raises CommandQueueFull when COMMAND_QUEUE_SIZE are waiting."""
+        try:
+            self._commands.put_nowait((kind, cmd_id, value_a, value_b, *more))
+        except queue.Full:
+            raise CommandQueueFull(f"control loop command queue full ({COMMAND_QUEUE_SIZE} waiting)") from None
+
+    def send_alarm(self, cmd_id: int, code: float, timeout_s: float = 1.0) -> None:
+        """Queue an alarm (the recorder's): it may wait for room (the loop takes COMMAND_BUDGET per
+        wake, so a full queue drains in a few wakes), never dropped for a burst of commands;
+        CommandQueueFull only if the loop is not draining at all (its heartbeat says so too)."""
+        try:
+            self._commands.put((CMD_ALARM, cmd_id, code, 0.0), timeout=timeout_s)
+        except queue.Full:
+            raise CommandQueueFull("control loop command queue full: the loop is not draining it") from None
 
     @property
     def alive(self) -> bool:
@@ -546,10 +602,10 @@ class LoopProcess:
     def stop(self, timeout_s: float = 1.5) -> None:
         """Stop the loop (graceful, then terminate, then kill) and release the shared memory."""
         if self._proc.is_alive():
-            try:
-                self._commands.put((CMD_STOP, 0, 0.0, 0.0))
-            except (ValueError, OSError):
-                pass
+            try:  # behind at most COMMAND_QUEUE_SIZE commands, COMMAND_BUDGET per wake
+                self._commands.put((CMD_STOP, 0, 0.0, 0.0), timeout=timeout_s)
+            except (ValueError, OSError, queue.Full):
+                pass  # a full queue that does not drain: the loop is stuck, terminated below
             self._proc.join(timeout_s)
             if self._proc.is_alive():
                 self._proc.terminate()

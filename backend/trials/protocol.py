@@ -9,6 +9,8 @@ feedback {tip, tip+shaft} x thickness {0.4, 0.8} mm x depth {15, 35, 55} mm x al
 
 from __future__ import annotations
 
+import re
+
 import hashlib
 import itertools
 import math
@@ -168,8 +170,27 @@ def parse_protocol(text: str) -> Protocol:
                     practice_trials=practice, source_sha256=hashlib.sha256(text.encode()).hexdigest())
 
 
+PROTOCOL_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+
+
+def load_named_protocol(name: str, directory: Path | None) -> Protocol:
+    """A protocol for the API: a built-in by name, or `<directory>/<name>.toml` (the study's
+    protocol folder). A name is never a path, so a request cannot make the backend read a file
+    outside that folder."""
+    if name in BUILTIN:
+        return parse_protocol(BUILTIN[name])
+    if not PROTOCOL_NAME.fullmatch(name):
+        raise ProtocolError(f"protocol: {name!r} is not a protocol name (letters, digits, '-' and '_'; "
+                            f"built-in: {', '.join(BUILTIN)})")
+    path = directory / f"{name}.toml" if directory is not None else None
+    if path is None or not path.is_file():
+        where = f" or a file {name}.toml in {directory}" if directory is not None else ""
+        raise ProtocolError(f"protocol: unknown protocol {name!r} (built-in: {', '.join(BUILTIN)}{where})")
+    return parse_protocol(path.read_text())
+
+
 def load_protocol(name_or_path: str) -> Protocol:
-    """A built-in protocol by name (`seed001`) or a TOML file by path."""
+    """A built-in protocol by name (`seed001`) or a TOML file by path (command line only)."""
     if name_or_path in BUILTIN:
         return parse_protocol(BUILTIN[name_or_path])
     path = Path(name_or_path)

@@ -191,8 +191,9 @@ def test_a_dead_loop_is_shown_within_1_s_and_the_console_comes_back(browser, tmp
         lost_grey = _grey_fraction(page.get_by_text(re.compile("Needle depth:")).first.screenshot())
         assert lost_grey > 0.8 and lost_grey > live_grey + 0.3, (live_grey, lost_grey)
 
-        # `run` restarts the backend; the same page (its viser connection never dropped) shows it
-        # live again, with the restart latched for a supervisor to acknowledge.
+        # `run` restarts the backend; the same page shows it live again, with the restart latched for
+        # a supervisor to acknowledge (the console outlived the backend; the page's WebSocket, proxied
+        # by the API at /console, dropped with it and reconnected by itself on the same session cookie).
         page.wait_for_function("() => /BACKEND_RESTARTED/.test(document.body.innerText) && "
                                "!/BACKEND LOST/.test(document.body.innerText)", timeout=180_000)
         st = httpx.get(rc.api_url + "/api/state", headers=rc.headers(), timeout=5).json()

@@ -428,7 +428,7 @@ def test_run_with_the_emulator_end_to_end(tmp_path, monkeypatch):
         assert m and float(m.group(2)) == CLI_RATE_HZ, log
         dev_port = int(m.group(1))
         api_port = int(rc.api_url.rsplit(":", 1)[1])
-        console_port = int(rc.console_url.rstrip("/").rsplit(":", 1)[1])
+        console_port = int(re.search(r"console: viser on http://127\.0\.0\.1:(\d+)/", rc.log()).group(1))
         procs = [psutil.Process(rc.proc.pid)] + psutil.Process(rc.proc.pid).children(recursive=True)
         assert any("emulator" in " ".join(p.cmdline()) for p in procs), procs
         assert _ports_in_use({dev_port}), "nothing bound to the emulator's port"

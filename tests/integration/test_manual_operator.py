@@ -29,7 +29,10 @@ def test_manual_operator_through_the_api(tmp_path):
         r = httpx.post(url, json={"velocity_mps": 0.004}, headers=rc.headers(), timeout=5.0)
         assert r.status_code == 200, r.text
         assert r.json()["event"]["kind"] == "operator"
-        time.sleep(1.0)
+        for _ in range(10):  # the console re-sends a non-zero velocity every 0.1 s (the loop's 0.25 s deadman)
+            time.sleep(0.1)
+            r = httpx.post(url, json={"velocity_mps": 0.004}, headers=rc.headers(), timeout=5.0)
+            assert r.status_code == 200, r.text
         p1 = _pos(rc)
         assert p1 - p0 > 0.002, (p0, p1)  # about 4 mm in 1 s of loop time, in air
         r = httpx.post(url, json={"velocity_mps": 0.0}, headers=rc.headers(), timeout=5.0)

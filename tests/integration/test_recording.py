@@ -39,7 +39,7 @@ def test_full_store_answers_503_raises_alarm_and_keeps_what_was_acknowledged(tmp
     st = Settings.build(env={"NEEDLE_CONSOLE_TOKEN": "s" * 24, "NEEDLE_CONSOLE_OPERATOR_TOKEN": "o" * 24})
     st = dataclasses.replace(st, recording=RecordingConfig(data_dir=str(tmp_path / "data")))
     op = {"Authorization": "Bearer " + "o" * 24}
-    with TestClient(create_app(st)) as client:
+    with TestClient(create_app(st), base_url="http://127.0.0.1") as client:
         ok = client.post("/api/press", headers=op)
         assert ok.status_code == 200, ok.text
         seq = ok.json()["event_seq"]
@@ -81,7 +81,7 @@ def test_each_trial_is_recorded_in_its_own_file_and_exports_per_trial(tmp_path):
     st = dataclasses.replace(st, recording=RecordingConfig(data_dir=str(tmp_path / "data")))
     sup, op = {"Authorization": "Bearer " + "s" * 24}, {"Authorization": "Bearer " + "o" * 24}
     pause = threading.Event()
-    with TestClient(create_app(st)) as client:
+    with TestClient(create_app(st), base_url="http://127.0.0.1") as client:
         rec = client.app.state.runtime.recorder
         run_rec = rec.recording_id
         r = client.post("/api/trials/sessions", headers=sup, json={"participant": "P01", "operator": "OP1", "seed": 5})

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import time
 
 import httpx
@@ -199,7 +200,8 @@ def test_default_run_listens_only_on_loopback(tmp_path):
         assert {c.laddr.ip for c in socks} == {"127.0.0.1"}, socks
         ports = {c.laddr.port for c in socks}
         assert int(rc.api_url.rsplit(":", 1)[1]) in ports
-        assert int(rc.console_url.rstrip("/").rsplit(":", 1)[1]) in ports
+        console_port = int(re.search(r"console: viser on http://127\.0\.0\.1:(\d+)/", rc.log()).group(1))
+        assert console_port in ports
     finally:
         stop_console(rc)
 

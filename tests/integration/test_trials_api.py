@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import time
 
-import httpx
 import pytest
 from websockets.sync.client import connect
 
@@ -25,14 +24,6 @@ def rc(tmp_path_factory):
     stop_console(rc)
 
 
-def _post(rc, path, role="supervisor", **kw):
-    return httpx.post(rc.api_url + path, headers=rc.headers(role), timeout=5.0, **kw)
-
-
-def _get(rc, path, role="supervisor"):
-    return httpx.get(rc.api_url + path, headers=rc.headers(role), timeout=10.0)
-
-
 def _drain(ws, seconds):
     out, end = [], time.monotonic() + seconds
     while time.monotonic() < end:
@@ -45,33 +36,33 @@ def _drain(ws, seconds):
 
 def test_session_lifecycle_blinding_and_bad_input(rc):
     ws_url = rc.api_url.replace("http", "ws") + "/api/stream?token="
-    assert _post(rc, "/api/press", "operator").status_code == 200  # no session: presses as before
-    bad = _post(rc, "/api/trials/sessions", json={"participant": "P01", "operator": "OP1", "protocol": "seed999"})
+    assert rc.post("/api/press", "operator").status_code == 200  # no session: presses as before
+    bad = rc.post("/api/trials/sessions", json={"participant": "P01", "operator": "OP1", "protocol": "seed999"})
     assert bad.status_code == 422 and "unknown protocol" in bad.json()["detail"]
-    name = _post(rc, "/api/trials/sessions", json={"participant": "Alice", "operator": "OP1"})
+    name = rc.post("/api/trials/sessions", json={"participant": "Alice", "operator": "OP1"})
     assert name.status_code == 422 and "session.participant" in name.json()["detail"]
-    assert _post(rc, "/api/trials/sessions", "operator", json={"participant": "P01", "operator": "OP1"}).status_code == 403
-    assert _get(rc, "/api/trials/current", "operator").json()["active"] is False
+    assert rc.post("/api/trials/sessions", "operator", json={"participant": "P01", "operator": "OP1"}).status_code == 403
+    assert rc.get("/api/trials/current", "operator").json()["active"] is False
 
-    r = _post(rc, "/api/trials/sessions", json={"participant": "P01", "operator": "OP1", "seed": 5})
+    r = rc.post("/api/trials/sessions", json={"participant": "P01", "operator": "OP1", "seed": 5})
     assert r.status_code == 201, r.text
     sid = r.json()["session_id"]
     assert r.json()["n_trials"] == 36 and r.json()["seed"] == 5 and len(r.json()["config_sha256"]) == 64
-    assert _post(rc, "/api/trials/sessions", json={"participant": "P02", "operator": "OP1"}).status_code == 409
+    assert rc.post("/api/trials/sessions", json={"participant": "P02", "operator": "OP1"}).status_code == 409
 
-    assert _get(rc, f"/api/trials/sessions/{sid}/schedule", "operator").status_code == 403
-    sched = _get(rc, f"/api/trials/sessions/{sid}/schedule").json()
+    assert rc.get(f"/api/trials/sessions/{sid}/schedule", "operator").status_code == 403
+    sched = rc.get(f"/api/trials/sessions/{sid}/schedule").json()
     expected = make_schedule(load_protocol("seed001"), 5)
     assert [s["condition"] for s in sched] == [t.condition.as_dict() for t in expected]
 
-    op_state = _get(rc, "/api/state", "operator").json()
+    op_state = rc.get("/api/state", "operator").json()
     assert op_state["blinded"] is True
     assert all(op_state[k] is None for k in ("mode", "alpha", "phase", "tip_force_n", "hand_force_n", "tip_depth_m"))
-    assert _get(rc, "/api/state").json()["blinded"] is False
-    presses_before = _get(rc, "/api/state").json()["presses"]
-    no_trial = _post(rc, "/api/press", "operator")
+    assert rc.get("/api/state").json()["blinded"] is False
+    presses_before = rc.get("/api/state").json()["presses"]
+    no_trial = rc.post("/api/press", "operator")
     assert no_trial.status_code == 409 and "no trial is running" in no_trial.json()["detail"]
-    assert _get(rc, "/api/state").json()["presses"] == presses_before  # nothing changed
+    assert rc.get("/api/state").json()["presses"] == presses_before  # nothing changed
 
     with connect(ws_url + rc.operator_token, open_timeout=5.0, max_size=2**23) as op, \
          connect(ws_url + rc.supervisor_token, open_timeout=5.0, max_size=2**23) as sup:
@@ -79,31 +70,31 @@ def test_session_lifecycle_blinding_and_bad_input(rc):
         # tip is in the tissue (the live demo's cycling operator): 409 until it is back in air.
         deadline = time.monotonic() + 90.0
         while True:
-            nxt = _post(rc, "/api/trials/next")
+            nxt = rc.post("/api/trials/next")
             if nxt.status_code != 409 or time.monotonic() > deadline:
                 break
             assert "retract the needle" in nxt.json()["detail"], nxt.text
-            assert _get(rc, "/api/trials/current").json()["state"] == "pending"  # nothing changed
+            assert rc.get("/api/trials/current").json()["state"] == "pending"  # nothing changed
             time.sleep(0.5)
         assert nxt.status_code == 200, nxt.text
         cond = nxt.json()["condition"]
         assert cond == expected[0].condition.as_dict() and nxt.json()["state"] == "ready"
-        st = _get(rc, "/api/state").json()
+        st = rc.get("/api/state").json()
         assert st["mode"] == cond["feedback"] and st["alpha"] == cond["alpha"]
         assert nxt.json()["phantom_confirmed"] is True  # applied by the loop (PHANTOM event), nothing to mount
-        assert _post(rc, "/api/trials/start").json()["state"] == "running"
-        again = _post(rc, "/api/trials/start")
+        assert rc.post("/api/trials/start").json()["state"] == "running"
+        again = rc.post("/api/trials/start")
         assert again.status_code == 409 and "already running" in again.json()["detail"]
-        assert _post(rc, "/api/trials/next").status_code == 409  # a second trial cannot become current
+        assert rc.post("/api/trials/next").status_code == 409  # a second trial cannot become current
         time.sleep(1.0)
-        ack = _post(rc, "/api/press", "operator")
+        ack = rc.post("/api/press", "operator")
         assert ack.status_code == 200, ack.text
         assert ack.json()["tip_depth_m"] is None and ack.json()["pos_m"] is None  # blinded operator
         time.sleep(0.5)
-        cur = _get(rc, "/api/trials/current", "operator").json()
+        cur = rc.get("/api/trials/current", "operator").json()
         assert cur["trial"] == 1 and cur["n_trials"] == 36 and cur["presses"] == 1 and cur["state"] == "running"
         assert cur["condition"] is None and cur["phantom"] is None
-        score = _post(rc, "/api/trials/finish")
+        score = rc.post("/api/trials/finish")
         assert score.status_code == 200, score.text
         score = score.json()
         assert score["source"] == "simulation-truth" and score["press_t_s"] == [ack.json()["loop_time_s"]]
@@ -118,20 +109,20 @@ def test_session_lifecycle_blinding_and_bad_input(rc):
     assert trial_op and all(m["condition"] is None and m["phantom"] is None for m in trial_op)
     assert {"frame", "score", "trial"} <= {m["type"] for m in sup_msgs}
     assert any(m["type"] == "trial" and m["condition"] == cond for m in sup_msgs)
-    phantom = [e for e in _get(rc, "/api/events").json() if e["kind"] == "phantom"]
+    phantom = [e for e in rc.get("/api/events").json() if e["kind"] == "phantom"]
     assert phantom and phantom[-1]["value"] == pytest.approx(cond["membrane_depth_mm"] / 1000)
-    ev = _get(rc, "/api/events", "operator").json()
+    ev = rc.get("/api/events", "operator").json()
     assert all(e["kind"] not in ("control", "phase") for e in ev)
 
-    assert _post(rc, "/api/trials/abort", json={"reason": ""}).status_code == 422
-    assert _post(rc, "/api/trials/abort", json={"reason": "phantom slipped"}).json()["abort_reason"] == "phantom slipped"
-    rec = _get(rc, f"/api/trials/sessions/{sid}/export").json()
+    assert rc.post("/api/trials/abort", json={"reason": ""}).status_code == 422
+    assert rc.post("/api/trials/abort", json={"reason": "phantom slipped"}).json()["abort_reason"] == "phantom slipped"
+    rec = rc.get(f"/api/trials/sessions/{sid}/export").json()
     assert rec["trials"][0]["outcome"] == score["outcome"] and rec["trials"][1]["state"] == "aborted"
-    rep = _get(rc, f"/api/trials/sessions/{sid}/report")
+    rep = rc.get(f"/api/trials/sessions/{sid}/report")
     assert rep.status_code == 200 and "data:image/png;base64," in rep.text
-    assert _post(rc, "/api/trials/sessions/close").status_code == 200
-    assert _post(rc, "/api/press", "operator").status_code == 200  # unblinded again
-    assert _get(rc, "/api/state", "operator").json()["blinded"] is False
+    assert rc.post("/api/trials/sessions/close").status_code == 200
+    assert rc.post("/api/press", "operator").status_code == 200  # unblinded again
+    assert rc.get("/api/state", "operator").json()["blinded"] is False
 
     # Everything above was committed to the study store before each answer.
     st = Store(rc.data_dir / STORE_FILE)

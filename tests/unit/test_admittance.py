@@ -197,24 +197,33 @@ def test_mode_and_alpha_switch_is_bumpless_on_the_closed_loop(to_mode, to_alpha)
 def test_gain_change_through_the_kernel_is_bumpless_and_guard_checked():
     import math
 
+    from backend.config import Settings
+    from backend.control.stability import checked_control
     from backend.runtime.kernel import CMD_CONTROL
     from backend.types import EventKind, RejectReason
 
-    # k_a 2000 -> 1500 N/m and k_if 0.02 -> 0.015 m/(N s) mid-insertion; k_pf unchanged (NaN).
-    step, before, k = _closed_loop_switch("gains", FeedbackMode.TIP, 6.0, 0.015, math.nan, 1500.0)
+    # k_a 2000 -> 1500 N/m and k_if 0.02 -> 0.015 m/(N s) mid-insertion; k_pf unchanged. The
+    # API verifies the set outside the loop and sends it complete with its alpha limit.
+    s = Settings.build(env={})
+    more = checked_control(s, s.controller, FeedbackMode.TIP, 6.0, {"k_if_m_per_n_s": 0.015, "k_a_n_per_m": 1500.0})
+    step, before, k = _closed_loop_switch("gains", FeedbackMode.TIP, 6.0, *more)
     assert step <= 0.1, f"actuator force stepped {step:.3f} N at the gain change (before: {before:.3f} N/sample)"
     assert (k.ctrl.k_if, k.ctrl.k_pf, k.ctrl.k_a) == (0.015, 1.0e-4, 1500.0)
     assert k.ctrl_cfg.k_a_n_per_m == 1500.0
-    # A set the guard refuses (k_a 20000 N/m: unstable at any alpha) and a negative gain change nothing.
-    for cmd_id, gains, reason in ((2, (math.nan, math.nan, 20000.0), RejectReason.UNSTABLE),
-                                  (3, (-0.01, math.nan, math.nan), RejectReason.INVALID_VALUE),
-                                  (4, (math.inf, math.nan, math.nan), RejectReason.INVALID_VALUE)):
-        k.apply(CMD_CONTROL, cmd_id, float(FeedbackMode.TIP), 6.0, *gains)
+    # A set nobody verified (k_a 20000 N/m, no limit), a limit exceeded, a negative and an
+    # infinite gain change nothing; the loop itself runs no stability computation.
+    for cmd_id, args, reason in ((2, (6.0, math.nan, math.nan, 20000.0), RejectReason.UNVERIFIED),
+                                 (6, (20.0, *more[:3], 17.0), RejectReason.UNSTABLE),
+                                 (3, (6.0, -0.01, math.nan, math.nan), RejectReason.INVALID_VALUE),
+                                 (4, (6.0, math.inf, math.nan, math.nan), RejectReason.INVALID_VALUE)):
+        k.apply(CMD_CONTROL, cmd_id, float(FeedbackMode.TIP), *args)
         ev = k.events.rows[(k.events.head - 1) % k.events.capacity]
         assert (int(ev["cmd_id"]), int(ev["kind"]), int(ev["code"])) == (cmd_id, EventKind.REJECTED, reason)
         assert (k.ctrl.k_if, k.ctrl.k_pf, k.ctrl.k_a) == (0.015, 1.0e-4, 1500.0)
-    # The guard judges alpha with the gains in use: alpha 20 in tip mode is stable with the new
-    # gains (limit ~20.7 with the stiffest tissue front) but not with the defaults (limit ~17.0).
+    # alpha is judged against the limit verified for the gains in use: alpha 20 in tip mode is
+    # stable with the new gains (limit ~20.7 with the stiffest tissue front, carried by the
+    # gain change) but not with the defaults (limit ~17.0).
+    assert 20.0 < more[3] < 21.0
     k.apply(CMD_CONTROL, 5, float(FeedbackMode.TIP), 20.0)
     ev = k.events.rows[(k.events.head - 1) % k.events.capacity]
     assert int(ev["kind"]) == EventKind.CONTROL and k.ctrl.alpha == 20.0

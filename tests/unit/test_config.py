@@ -23,7 +23,14 @@ def test_tokens_from_environment():
 def test_non_loopback_requires_explicit_token():
     with pytest.raises(ConfigError, match="NEEDLE_CONSOLE_TOKEN"):
         Settings.build(env={}, host="0.0.0.0")
-    assert Settings.build(env={"NEEDLE_CONSOLE_TOKEN": "z" * 20}, host="0.0.0.0").api.host == "0.0.0.0"
+    remote = {"NEEDLE_CONSOLE_TOKEN": "z" * 20, "NEEDLE_CONSOLE_ALLOWED_HOSTS": "console.lab.example"}
+    with pytest.raises(ConfigError, match="TLS"):  # beyond loopback: TLS or an explicit --insecure-http
+        Settings.build(env=remote, host="0.0.0.0")
+    with pytest.raises(ConfigError, match="ALLOWED_HOSTS"):  # and the names clients use
+        Settings.build(env={"NEEDLE_CONSOLE_TOKEN": "z" * 20, "NEEDLE_CONSOLE_INSECURE_HTTP": "1"}, host="0.0.0.0")
+    api = Settings.build(env={**remote, "NEEDLE_CONSOLE_INSECURE_HTTP": "1"}, host="0.0.0.0").api
+    assert api.host == "0.0.0.0" and "console.lab.example" in api.allowed_host_names()
+    assert "0.0.0.0" not in api.allowed_host_names()
 
 
 @pytest.mark.parametrize("change, field", [

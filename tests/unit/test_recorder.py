@@ -20,7 +20,8 @@ from backend.recording.mcap_io import EVENTS_TOPIC, SAMPLES_TOPIC, RecordingWrit
 from backend.recording.recorder import Recorder, RecorderFault
 from backend.recording.store import STORE_FILE, Store
 from backend.recording.writer import (
-    C_BEHIND, C_LOST, F_FIRST, F_LAST, F_SAMPLES, N_COUNTERS, RUN, TRIAL, RingWriter, Target, counter_index,
+    C_BEHIND, C_CURSOR, C_EV_CURSOR, C_LOST, F_FIRST, F_LAST, F_SAMPLES, N_COUNTERS, RUN, TRIAL, RingWriter, Target,
+    counter_index,
 )
 from backend.runtime.ring import Telemetry
 from backend.types import EVENT_DTYPE, SAMPLE_DTYPE, AlarmCode, EventKind
@@ -197,11 +198,22 @@ def test_disk_full_on_mcap_raises_fault_refuses_new_trials_and_keeps_acknowledge
         assert hh.alarms.count(AlarmCode.RECORDER_FAULT) == 1
         with pytest.raises(RecorderFault, match="refused"):
             hh.rec.open_trial("s1", 0)
-        # The press acknowledged before the fault is still there; SQLite still takes new commands.
+        # The press acknowledged before the fault is still there. SQLite still takes new commands,
+        # but while the samples do not reach the disk they are refused (not acknowledged): the
+        # audit row is committed, marked refused; the e-stop is never refused.
         run = hh.rec.run_id
         assert hh.rec.store.execute("SELECT COUNT(*) FROM presses WHERE run_id=?", (run,))[0][0] == 1
+        assert hh.rec.faulted
+        with pytest.raises(RecorderFault, match="recording is faulted: .*No space left"):
+            hh.rec.check_command("press")
         seq2 = push_event(hh.tele.events, EventKind.PRESS, 0, 2.0, cmd_id=2)
-        hh.rec.commit_command("operator", "press", 2, seq2, "press")
+        with pytest.raises(RecorderFault, match="recording is faulted"):
+            hh.rec.commit_command("operator", "press", 2, seq2, "press")
+        hh.rec.check_command("estop")
+        hh.rec.commit_command("operator", "estop", 3, None, "estop")
+        audit = hh.rec.store.audit(run)
+        assert [(a.command, a.cmd_id) for a in audit] == [("press", 1), ("press", 2), ("estop", 3)]
+        assert "refused: recording is faulted" in audit[1].detail and audit[2].detail == ""
         assert hh.rec.store.recordings()[-1]["status"] == "faulted"
         # What reached the file before the fault reads back as a prefix of the data.
         data = read_recording(hh.rec.store.recordings()[-1]["path"])
@@ -432,3 +444,52 @@ def test_trial_file_takes_the_rows_since_its_start_time(core):
     w.open(TRIAL, Target(3, str(tmp / "trial2.mcap"), {}), from_t_s=0.0)
     w.close(TRIAL)
     assert list(read_recording(tmp / "trial2.mcap").events["seq"]) == [press]
+
+
+def test_after_a_fault_the_cursor_stays_and_a_resumed_writer_takes_the_backlog(tmp_path):
+    tele = Telemetry.create(CAP, 256)
+    cfg = RecordingConfig(data_dir=str(tmp_path))
+    try:
+        c1 = [0] * N_COUNTERS
+        made: list = []
+        w1 = RingWriter(tele, cfg, c1, sample_cursor=0, event_cursor=0, opener=faultfs.opener(1 << 40, made=made))
+        w1.open(RUN, Target(1, str(tmp_path / "a.mcap"), {}))
+        rows = push_samples(tele.samples, 3000)
+        w1.pump()
+        assert c1[C_CURSOR] == 3000 and not w1.fault
+        made[0].budget = made[0].written  # the disk is full from here on
+        rows = np.concatenate([rows, push_samples(tele.samples, 2000)])
+        w1.pump()
+        assert "No space left" in w1.fault
+        stopped = c1[C_CURSOR]
+        assert stopped == 3000  # the failed batch is not counted as written
+        rows = np.concatenate([rows, push_samples(tele.samples, 2500)])  # backlog above behind_fraction
+        w1.pump()
+        assert c1[C_CURSOR] == stopped  # nothing is read after the fault
+        w1.close_all()
+        first = read_recording(tmp_path / "a.mcap").samples
+        assert len(first) >= stopped and list(first["seq"]) == list(range(1, len(first) + 1))
+        c2 = [0] * N_COUNTERS
+        w2 = RingWriter(tele, cfg, c2, sample_cursor=0, event_cursor=0)
+        w2.open(RUN, Target(2, str(tmp_path / "b.mcap"), {}))
+        w2.resume(stopped, c1[C_EV_CURSOR])
+        w2.pump()
+        assert (c2[C_LOST], w2.behind, w2.episodes) == (0, False, 0)  # a catch-up is not falling behind
+        w2.close_all()
+        second = read_recording(tmp_path / "b.mcap").samples
+        assert second.tobytes() == rows[stopped:].tobytes()
+        # Resumed from further back than the ring holds: those rows are counted as lost.
+        c3 = [0] * N_COUNTERS
+        w3 = RingWriter(tele, cfg, c3, sample_cursor=0, event_cursor=0)
+        w3.open(RUN, Target(3, str(tmp_path / "c.mcap"), {}))
+        w3.resume(0, 0)
+        assert c3[C_LOST] == tele.samples.head - CAP + CAP // 4 and c3[C_CURSOR] == tele.samples.head - 3 * CAP // 4
+        w3.close_all()
+    finally:
+        tele.close()
+
+
+def test_commands_never_refused_while_faulted_are_the_kernels_estop_and_ack():
+    from backend.runtime.kernel import CMD_ACK, CMD_ESTOP
+
+    assert recorder_mod.ALWAYS_ALLOWED == {CMD_ACK, CMD_ESTOP}

@@ -146,30 +146,32 @@ def test_estimator_channels_reach_frames_from_a_kernel_run():
 
 
 def test_a_blinded_operator_gets_press_events_without_depth():
-    from backend.api.stream import blinded_event, event_msg, operator_may_see
+    from backend.api.stream import event_msg, role_view
     from backend.types import EVENT_DTYPE, EventKind
 
     row = np.zeros(1, dtype=EVENT_DTYPE)[0]
     row["seq"], row["kind"], row["tip_depth_m"], row["pos_m"], row["value"] = 4, EventKind.PRESS, 0.0351, 0.0501, 2.0
-    msg = event_msg(row)
+    msg = event_msg(row, blinded=True)
     assert msg.tip_depth_m == pytest.approx(0.0351) and "35.10 mm" in msg.message  # supervisor copy
-    op = blinded_event(msg)
-    assert operator_may_see(msg, True)
-    assert op.tip_depth_m is None and op.pos_m is None and "mm" not in op.message
-    assert (op.seq, op.kind, op.value) == (4, "press", 2.0)
-    assert "35" not in op.model_dump_json()  # nothing in the wire text gives the depth away
+    assert role_view("supervisor", msg) is msg
+    for role in ("operator", "observer"):
+        op = role_view(role, msg)
+        assert op.tip_depth_m is None and op.pos_m is None and "mm" not in op.message
+        assert (op.seq, op.kind, op.value) == (4, "press", 2.0)
+        assert "35" not in op.model_dump_json()  # nothing in the wire text gives the depth away
 
 
-def test_the_operator_view_is_one_rule_for_stream_backfill_and_rest():
-    from backend.api.stream import event_msg, operator_view
+def test_the_role_view_is_one_rule_for_stream_backfill_and_rest():
+    from backend.api.stream import event_msg, role_view
     from backend.types import EVENT_DTYPE, EventKind
 
     row = np.zeros(1, dtype=EVENT_DTYPE)[0]
     row["seq"], row["kind"], row["tip_depth_m"], row["pos_m"], row["value"] = 5, EventKind.PRESS, 0.0351, 0.0501, 1.0
-    press = event_msg(row)
+    press, press_b = event_msg(row), event_msg(row, blinded=True)
     row["kind"], row["value"] = EventKind.PHANTOM, 0.035
-    phantom = event_msg(row)
-    assert operator_view(press, False) is press and operator_view(phantom, False) is phantom  # no session
-    seen = operator_view(press, True)
+    phantom, phantom_b = event_msg(row), event_msg(row, blinded=True)
+    # Emitted outside a session: shown as is, whatever the blinding is now.
+    assert role_view("operator", press, True) is press and role_view("operator", phantom, True) is phantom
+    seen = role_view("operator", press_b, False)  # emitted during a session: blinded ever after
     assert seen.tip_depth_m is None and seen.pos_m is None and seen.seq == 5
-    assert operator_view(phantom, True) is None  # the condition never reaches the operator
+    assert role_view("operator", phantom_b) is None and role_view("observer", phantom_b) is None

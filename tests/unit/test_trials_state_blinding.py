@@ -11,7 +11,7 @@ from fastapi.testclient import TestClient
 from backend.api.auth import TokenTable
 from backend.api.deps import Runtime
 from backend.api.routes import system
-from backend.api.routes.system import BLINDED_STATE_FIELDS
+from backend.api.stream import BLINDED_STATE_FIELDS
 from backend.config import Settings
 from backend.types import SAMPLE_DTYPE, FeedbackMode, LoopStats, Phase
 

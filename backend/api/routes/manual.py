@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends, HTTPException, status
 
-from backend.api.auth import Role
+from backend.api.auth import Principal, Role
 from backend.api.deps import Runtime, get_runtime, require
 from backend.api.routes.commands import _ERRORS, send_and_wait
 from backend.api.schemas import CommandAck, ErrorBody, OperatorRequest
+from backend.api.stream import role_view
 from backend.runtime.kernel import CMD_OPERATOR
 
 router = APIRouter(prefix="/api", tags=["commands"])
@@ -15,11 +16,11 @@ router = APIRouter(prefix="/api", tags=["commands"])
 
 @router.post("/operator", response_model=CommandAck, responses={**_ERRORS, 409: {"model": ErrorBody}})
 async def operator(body: OperatorRequest, rt: Runtime = Depends(get_runtime),
-                   role: Role = Depends(require(Role.OPERATOR))) -> CommandAck:
+                   who: Principal = Depends(require(Role.OPERATOR))) -> CommandAck:
     """Set the simulated hand's intended velocity (m/s, +-10 mm/s). It moves the needle, so it
     needs the operator role; the safety supervisor still limits the actuator. 409 unless the
     backend runs with `--operator manual`."""
-    ev = await send_and_wait(rt, CMD_OPERATOR, body.velocity_mps, role=role)
+    ev = await send_and_wait(rt, who, CMD_OPERATOR, body.velocity_mps)
     if ev.kind == "rejected":
         raise HTTPException(status.HTTP_409_CONFLICT, ev.message)
-    return CommandAck(ok=True, event=ev)
+    return CommandAck(ok=True, event=role_view(who.role, ev))

@@ -12,7 +12,7 @@ import math
 
 from fastapi import APIRouter, Depends, HTTPException, status
 
-from backend.api.auth import Role
+from backend.api.auth import Principal, Role
 from backend.api.deps import Runtime, get_runtime, require
 from backend.api.routes.commands import send_and_wait
 from backend.api.schemas import ErrorBody, ReplayRequest, ReplayState
@@ -75,7 +75,7 @@ _ERRORS = {401: {"model": ErrorBody}, 409: {"model": ErrorBody}, 503: {"model": 
 
 
 @router.get("/replay", response_model=ReplayState, responses=_ERRORS)
-async def get_replay(rt: Runtime = Depends(get_runtime), _: Role = Depends(require(Role.OPERATOR))) -> ReplayState:
+async def get_replay(rt: Runtime = Depends(get_runtime), _: Principal = Depends(require(Role.OBSERVER))) -> ReplayState:
     """Pacing of the replay; 409 when the backend runs a live plant (async: it reads the hub's events on
     the event loop's thread, where the hub appends them)."""
     return _require_replay(rt)
@@ -83,7 +83,7 @@ async def get_replay(rt: Runtime = Depends(get_runtime), _: Role = Depends(requi
 
 @router.post("/replay", response_model=ReplayState, responses=_ERRORS)
 async def set_replay(body: ReplayRequest, rt: Runtime = Depends(get_runtime),
-                     role: Role = Depends(require(Role.OPERATOR))) -> ReplayState:
+                     who: Principal = Depends(require(Role.OPERATOR))) -> ReplayState:
     """Change speed, seek and/or pause; answers once the loop has applied it (loop time then advances
     at speed x wall time, and not at all while paused). `seek_s` jumps to that recorded loop time
     (clamped to the recording); a seek after the end plays on from there, otherwise an ended
@@ -92,7 +92,7 @@ async def set_replay(body: ReplayRequest, rt: Runtime = Depends(get_runtime),
     speed = math.nan if body.speed is None else body.speed
     pause = math.nan if body.paused is None else float(body.paused)
     seek = math.nan if body.seek_s is None else body.seek_s
-    ev = await send_and_wait(rt, CMD_REPLAY, speed, pause, role=role, more=(seek,))
+    ev = await send_and_wait(rt, who, CMD_REPLAY, speed, pause, more=(seek,))
     if ev.kind == "rejected":
         raise HTTPException(status.HTTP_409_CONFLICT, ev.message)
     # The loop's answer as one moment: status, speed and loop time all from its REPLAY event (the

@@ -9,12 +9,14 @@ from backend.api.routes.replay import replay_state
 from backend.plant.base import capabilities_of
 from backend.api.schemas import PlantModel, HelloMsg, LayerModel
 from backend.api.auth import Role
-from backend.api.stream import StreamClient, operator_view
+from backend.api.deps import bearer_token
+from backend.api.stream import StreamClient, role_view, sees_everything
 from backend.config import TissueConfig
 from backend.types import DISPLAY_CHANNELS
 
 router = APIRouter(prefix="/api", tags=["stream"])
 BACKFILL_EVENTS = 50
+LOOP_LOST_CLOSE = 4001  # WebSocket close code: the control loop is lost (application range 4000-4999)
 
 
 def hello_layers(tissue: TissueConfig, with_membranes: bool) -> list[LayerModel]:
@@ -39,16 +41,39 @@ def plant_model(settings) -> PlantModel:
 @router.websocket("/stream")
 async def stream(ws: WebSocket) -> None:
     rt = ws.app.state.runtime
-    header = ws.headers.get("authorization", "")
-    token = ws.query_params.get("token") or (header[7:] if header.lower().startswith("bearer ") else None)
-    role = rt.tokens.primary_role(token)
+    if rt is None:
+        await ws.close(code=status.WS_1013_TRY_AGAIN_LATER, reason="backend is starting")
+        return
+    role = rt.tokens.primary_role(bearer_token(ws.headers, ws.query_params))
     if role is None:
         await ws.close(code=status.WS_1008_POLICY_VIOLATION, reason="missing or invalid token")
         return
-    await ws.accept()
+    ok, reason, _ = rt.loop.status()
+    # Refusals a client should tell apart are accepted and then closed with a typed code (a close
+    # before the accept reaches the client only as HTTP 403).
+    if not ok and not rt.loop.alive:  # a dead loop: say so instead of a stream that never speaks
+        await ws.accept()
+        await ws.close(code=LOOP_LOST_CLOSE, reason=f"backend lost: {reason}"[:120])
+        return
+    if len(rt.hub.clients) >= rt.settings.api.max_connections:
+        await ws.accept()
+        await ws.close(code=status.WS_1013_TRY_AGAIN_LATER, reason="too many stream connections")
+        return
+    client = StreamClient(role=role.value)
+    rt.hub.clients.add(client)  # before the first await: the cap above cannot be overtaken
+    try:
+        await ws.accept()
+        await _serve_stream(ws, rt, role, client)
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        rt.hub.clients.discard(client)
+
+
+async def _serve_stream(ws: WebSocket, rt, role: Role, client: StreamClient) -> None:
     s = rt.settings
     # One reading of the blinding flag for the hello and the backfill, so they cannot disagree.
-    blinded = role == Role.OPERATOR and rt.hub.blind_operator()
+    blinded = not sees_everything(role) and rt.hub.blind_operator()
     hello = HelloMsg(
         version=__version__, role=role.value, dt_s=s.loop.dt_s, bucket_samples=s.api.bucket_samples,
         frame_rate_hz=s.api.frame_rate_hz, channels=list(DISPLAY_CHANNELS),
@@ -57,23 +82,19 @@ async def stream(ws: WebSocket) -> None:
         operator_policy=s.operator.policy,
         layers=hello_layers(s.tissue, with_membranes=not blinded), plant=plant_model(s),
     )
-    client = StreamClient(role=role.value)
-    rt.hub.clients.add(client)
-    try:
-        await ws.send_text(hello.model_dump_json())
-        # Backfill recent events so a client that joins late sees the alarm state and last presses.
-        shown = (e if role != Role.OPERATOR else operator_view(e, blinded) for e in rt.hub.recent_events)
-        for ev in [e for e in shown if e is not None][-BACKFILL_EVENTS:]:
-            await ws.send_text(ev.model_dump_json())
-        trial_status = getattr(ws.app.state, "trial_status", None)
-        if trial_status is not None:  # the current trial banner, role-filtered
-            msg = trial_status(role.value)
-            if msg is not None:
-                await ws.send_text(msg.model_dump_json())
-        while True:
-            for text in await client.next_messages():
-                await ws.send_text(text)
-    except (WebSocketDisconnect, RuntimeError):
-        pass
-    finally:
-        rt.hub.clients.discard(client)
+    await ws.send_text(hello.model_dump_json())
+    # Backfill recent events so a client that joins late sees the alarm state and last presses.
+    shown = (role_view(role, e) for e in list(rt.hub.recent_events))
+    for ev in [e for e in shown if e is not None][-BACKFILL_EVENTS:]:
+        await ws.send_text(ev.model_dump_json())
+    trial_status = getattr(ws.app.state, "trial_status", None)
+    if trial_status is not None:  # the current trial banner, role-filtered
+        msg = trial_status(role.value)
+        if msg is not None:
+            await ws.send_text(msg.model_dump_json())
+    while True:
+        for text in await client.next_messages():
+            await ws.send_text(text)
+        if client.closing:  # the loop died: the last LinkMsg went out, then a typed close
+            await ws.close(code=LOOP_LOST_CLOSE, reason=client.closing[:120])
+            return

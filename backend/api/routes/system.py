@@ -6,10 +6,10 @@ from fastapi import APIRouter, Depends, HTTPException, status
 from fastapi.responses import JSONResponse
 
 from backend import __version__
-from backend.api.auth import Role
+from backend.api.auth import Principal, Role
 from backend.api.deps import Runtime, get_runtime, require
 from backend.api.schemas import ErrorBody, Health, SafetyModel, State, StreamEnvelope
-from backend.api.stream import SAFETY_LABELS
+from backend.api.stream import SAFETY_LABELS, role_view
 from backend.runtime.loop import HEARTBEAT_MAX_AGE_S
 from backend.types import ALARM_MESSAGES, PHASE_LABELS, FeedbackMode, Phase, SafetyState
 
@@ -20,33 +20,43 @@ router = APIRouter(prefix="/api", tags=["system"])
 
 @router.get("/health", response_model=Health, responses={503: {"model": Health}})
 def health(rt: Runtime = Depends(get_runtime)) -> JSONResponse:
+    """Loop, recorder and writer separately: `ok` when all are, `degraded` when the loop runs but
+    recording does not (nothing moves until a supervisor acknowledges and recording is real
+    again), `starting`, or `down` (the loop is gone). 200 only for `ok`."""
     st = rt.loop.stats()
     if st.running and st.heartbeat_age_s < HEARTBEAT_MAX_AGE_S:
-        word = "ok"
+        loop_word = "ok"
     elif rt.loop.alive:
-        word = "starting"
+        loop_word = "starting" if not st.running else "stalled"
     else:
+        loop_word = "down"
+    rec = rt.recorder.health() if rt.recorder is not None else None
+    recorder_word = "off" if rec is None else rec.recorder
+    writer_word = "off" if rec is None else rec.writer
+    reason = "" if rec is None else rec.reason
+    if loop_word == "down":
         word = "down"
-    body = Health(status=word, loop_running=st.running, heartbeat_age_s=st.heartbeat_age_s, version=__version__)
+    elif loop_word != "ok":
+        word = "starting" if loop_word == "starting" else "degraded"
+    elif recorder_word not in ("ok", "off") or writer_word not in ("alive", "stopped", "off"):
+        word = "degraded"
+    else:
+        word = "ok"
+    body = Health(status=word, loop=loop_word, recorder=recorder_word, writer=writer_word, reason=reason,
+                  writer_restarts=rec.restarts if rec else 0,
+                  unrecorded_since_wall_s=rec.unrecorded_since_wall_s if rec else None,
+                  loop_running=st.running, heartbeat_age_s=st.heartbeat_age_s, version=__version__)
     return JSONResponse(body.model_dump(), status_code=200 if word == "ok" else 503)
 
 
-# Fields of State an operator does not get while a trial session is active (issue 7 blinding).
-BLINDED_STATE_FIELDS = ("pos_m", "tip_depth_m", "tip_force_n", "shaft_force_n", "hand_force_n", "actuator_force_n",
-                        "phase", "mode", "alpha")
-
-
 @router.get("/state", response_model=State, responses={503: {"model": ErrorBody}})
-def state(rt: Runtime = Depends(get_runtime), role: Role = Depends(require(Role.OPERATOR))) -> State:
+def state(rt: Runtime = Depends(get_runtime), who: Principal = Depends(require(Role.OBSERVER))) -> State:
     """The latest sample, safety and loop statistics; 503 with the reason while the loop is lost
     (its last sample would look live)."""
     ok, reason, _ = rt.loop.status()
     if not ok:
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, f"backend lost: {reason}")
-    full = _state(rt)
-    if role == Role.OPERATOR and rt.hub.blind_operator():
-        return full.model_copy(update={**dict.fromkeys(BLINDED_STATE_FIELDS), "blinded": True})
-    return full
+    return role_view(who.role, _state(rt), rt.hub.blind_operator())
 
 
 def _state(rt: Runtime) -> State:

@@ -17,8 +17,10 @@ from fastapi import APIRouter, Depends, HTTPException, Request, status
 from fastapi.responses import HTMLResponse
 
 from backend import __version__
-from backend.api.auth import Role
+from backend.api.audit import AuditedRoute
+from backend.api.auth import Principal, Role
 from backend.api.deps import Runtime, get_runtime, require
+from backend.api.stream import role_view
 from backend.api.routes.commands import send_and_wait
 from backend.api.schemas import (
     AbortRequest, ConditionModel, ErrorBody, ScheduleEntry, ScoreMsg, SessionCreate, SessionInfo, TrialStatusMsg,
@@ -27,15 +29,17 @@ from backend.clock import wall_time_s
 from backend.plant.base import capabilities_of
 from backend.runtime.kernel import CMD_CONTROL, CMD_PHANTOM
 from backend.trials.manager import TrialManager, condition_settings
-from backend.trials.protocol import ProtocolError, load_protocol
+from backend.trials.protocol import ProtocolError, load_named_protocol
 from backend.trials.scoring import SOURCE_PHANTOM, SOURCE_TRUTH
 from backend.trials.report import clean_json, figures, render_html, session_record, session_rows
 from backend.trials.session import Session, SessionError, Trial, TrialTransitionError, config_hash
 from backend.trials.stats import summarize
 from backend.types import FeedbackMode, RejectReason
 
-router = APIRouter(prefix="/api/trials", tags=["trials"])
+router = APIRouter(prefix="/api/trials", tags=["trials"], route_class=AuditedRoute)
+PROTOCOLS_DIR = "protocols"  # under the data folder: the only place a session's protocol file is read from
 _ERR = {401: {"model": ErrorBody}, 403: {"model": ErrorBody}, 409: {"model": ErrorBody}, 422: {"model": ErrorBody}}
+_SESSION_ERR = {**_ERR, 404: {"model": ErrorBody, "description": "no such session"}}
 
 
 def get_trials(request: Request) -> TrialManager:
@@ -52,7 +56,11 @@ def phantom_text(t: Trial) -> str:
 
 
 def status_msg(m: TrialManager, role: str) -> TrialStatusMsg:
-    """The current trial's status; condition fields only for the supervisor role."""
+    """The current trial's status as `role` may see it (condition fields: supervisor only, by role_view)."""
+    return role_view(role, _full_status(m))
+
+
+def _full_status(m: TrialManager) -> TrialStatusMsg:
     s = m.active
     if s is None:
         return TrialStatusMsg(session_id=None, active=False, trial=0, n_trials=0, state="pending")
@@ -60,21 +68,21 @@ def status_msg(m: TrialManager, role: str) -> TrialStatusMsg:
     if t is None:  # between trials: show the last finished one, else the next
         done = [x for x in s.trials if x.state.value in ("done", "aborted")]
         t = done[-1] if done else s.next_pending
-    sup = role == Role.SUPERVISOR.value
     return TrialStatusMsg(
         session_id=s.id, active=True, trial=t.index + 1 if t else 0, n_trials=s.n,
         practice=t.scheduled.practice if t else False, state=t.state.value if t else "pending",
         presses=len(t.presses) if t else 0,
-        condition=_cond(t) if (sup and t) else None,
-        phantom=phantom_text(t) if (sup and t) else None,
-        phantom_confirmed=m.phantom_confirmed if sup else False,
-        abort_reason=t.abort_reason if (sup and t) else None,
-        score_source=getattr(t.score, "source", None) if (sup and t) else None,
+        condition=_cond(t) if t else None,
+        phantom=phantom_text(t) if t else None,
+        phantom_confirmed=m.phantom_confirmed,
+        abort_reason=t.abort_reason if t else None,
+        score_source=getattr(t.score, "source", None) if t else None,
     )
 
 
 def broadcast(rt: Runtime, m: TrialManager) -> None:
-    rt.hub.publish(status_msg(m, Role.SUPERVISOR.value), status_msg(m, Role.OPERATOR.value))
+    full = _full_status(m)
+    rt.hub.publish(full, role_view(Role.OBSERVER, full))
 
 
 def _loop_time(rt: Runtime) -> float:
@@ -112,7 +120,7 @@ def create_session(body: SessionCreate, rt: Runtime = Depends(get_runtime), m: T
     if m.active is not None:
         raise HTTPException(status.HTTP_409_CONFLICT, f"session {m.active.id} is still active; finish or close it first")
     try:
-        protocol = load_protocol(body.protocol)
+        protocol = load_named_protocol(body.protocol, rt.settings.recording.data_path / PROTOCOLS_DIR)
         seed = body.seed if body.seed is not None else secrets.randbits(32)
         s = Session(participant=body.participant, operator=body.operator, protocol=protocol, seed=seed,
                     software_version=__version__, config_sha256=config_hash(rt.settings),
@@ -129,7 +137,7 @@ def list_sessions(m: TrialManager = Depends(get_trials), _: Role = Depends(requi
     return [_info(m, s) for s in m.sessions.values()]
 
 
-@router.get("/sessions/{session_id}/schedule", response_model=list[ScheduleEntry], responses=_ERR)
+@router.get("/sessions/{session_id}/schedule", response_model=list[ScheduleEntry], responses=_SESSION_ERR)
 def schedule(session_id: str, m: TrialManager = Depends(get_trials), _: Role = Depends(require(Role.SUPERVISOR))):
     s = _session(m, session_id)
     return [ScheduleEntry(trial=t.index + 1, practice=t.scheduled.practice, state=t.state.value, condition=_cond(t),
@@ -149,13 +157,13 @@ def close_session(rt: Runtime = Depends(get_runtime), m: TrialManager = Depends(
 
 
 @router.get("/current", response_model=TrialStatusMsg)
-def current(m: TrialManager = Depends(get_trials), role: Role = Depends(require(Role.OPERATOR))) -> TrialStatusMsg:
-    return status_msg(m, role.value)
+def current(m: TrialManager = Depends(get_trials), who: Principal = Depends(require(Role.OBSERVER))) -> TrialStatusMsg:
+    return status_msg(m, who.role.value)
 
 
 @router.post("/next", response_model=TrialStatusMsg, responses=_ERR)
-async def next_trial(rt: Runtime = Depends(get_runtime), m: TrialManager = Depends(get_trials),
-                     _: Role = Depends(require(Role.SUPERVISOR))) -> TrialStatusMsg:
+async def next_trial(request: Request, rt: Runtime = Depends(get_runtime), m: TrialManager = Depends(get_trials),
+                     who: Principal = Depends(require(Role.SUPERVISOR))) -> TrialStatusMsg:
     """pending -> ready: the controller gets the condition's mode and alpha, and the loop the
     condition's phantom (kernel command `phantom`). A simulated plant applies it (a PHANTOM event
     before the trial is ready; refused with 409 while the tip is in the tissue); any other plant
@@ -168,15 +176,22 @@ async def next_trial(rt: Runtime = Depends(get_runtime), m: TrialManager = Depen
     nxt = s.next_pending
     if nxt is None:
         raise HTTPException(status.HTTP_409_CONFLICT, "every trial of this session is done or aborted")
+    from backend.control.stability import StabilityError, checked_control
+
     target = condition_settings(rt.settings, nxt.scheduled.condition)
     cond = nxt.scheduled.condition
-    ev = await send_and_wait(rt, CMD_PHANTOM, cond.membrane_depth_m, cond.membrane_thickness_m, role=Role.SUPERVISOR)
+    mode = FeedbackMode.parse(target.controller.mode)
+    current = getattr(request.app.state, "controller", rt.settings.controller)
+    try:  # verified here, outside the loop, with the gains the loop runs
+        more = await asyncio.to_thread(checked_control, rt.settings, current, mode, target.controller.alpha, {})
+    except StabilityError as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, f"controller refused the condition: {exc}") from None
+    ev = await send_and_wait(rt, who, CMD_PHANTOM, cond.membrane_depth_m, cond.membrane_thickness_m)
     simulated = ev.kind == "phantom"
     if ev.kind == "rejected" and ev.label != RejectReason.NOT_SIMULATED.name:
         hint = " (retract the needle out of the tissue first)" if ev.label == RejectReason.INVALID_VALUE.name else ""
         raise HTTPException(status.HTTP_409_CONFLICT, f"simulated phantom refused: {ev.message}{hint}")
-    ev = await send_and_wait(rt, CMD_CONTROL, float(FeedbackMode.parse(target.controller.mode)),
-                             target.controller.alpha)
+    ev = await send_and_wait(rt, who, CMD_CONTROL, float(mode), target.controller.alpha, more=more)
     if ev.kind == "rejected":
         raise HTTPException(status.HTTP_409_CONFLICT, f"controller refused the condition: {ev.message}")
     await asyncio.to_thread(m.prepare_next)  # commits to the store (fsync): off the event loop
@@ -263,13 +278,13 @@ def abort(body: AbortRequest, rt: Runtime = Depends(get_runtime), m: TrialManage
         session_id=s.id, active=False, trial=s.n, n_trials=s.n, state="aborted")
 
 
-@router.get("/sessions/{session_id}/export", responses=_ERR)
+@router.get("/sessions/{session_id}/export", responses=_SESSION_ERR)
 def export(session_id: str, m: TrialManager = Depends(get_trials), _: Role = Depends(require(Role.SUPERVISOR))):
     """The session file `needle-console report SESSION` reads (NaN as null)."""
     return clean_json(session_record(_session(m, session_id)))
 
 
-@router.get("/sessions/{session_id}/report", response_class=HTMLResponse, responses=_ERR)
+@router.get("/sessions/{session_id}/report", response_class=HTMLResponse, responses=_SESSION_ERR)
 def report(session_id: str, m: TrialManager = Depends(get_trials), _: Role = Depends(require(Role.SUPERVISOR))):
     s = _session(m, session_id)
     rows = session_rows(s)
