@@ -311,7 +311,6 @@ class ConsoleApp:
         if not dirty:
             return
         lost = link.startswith("lost")
-        self.alert.content = alert_text(link, alarm, warning)
         self.graph.plot.visible = not blinded
         self.scene.set_needle_visible(not blinded)
         if blinded:
@@ -331,7 +330,10 @@ class ConsoleApp:
             lines.insert(0, replay_text(replay))
         if plant is not None and plant.kind == "device":
             lines.insert(0, device_text(plant.name, drive))
+        # The numbers (greyed when lost) go out before the alert line: the browser applies viser's
+        # messages in order, so "BACKEND LOST" never shows beside numbers that still look live.
         self.status.content = grey(lines) if lost else "\n\n".join(lines)
+        self.alert.content = alert_text(link, alarm, warning)
         self.graph.render()
 
     def run(self) -> None:

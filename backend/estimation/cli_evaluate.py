@@ -11,12 +11,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import typing
 from pathlib import Path
 
 import numpy as np
 
-from backend.config import Settings
-from backend.estimation.friction import VARIANTS, EstimatorConfig, estimate_offline
+from backend.config import ConfigError, OperatorConfig, Settings
+from backend.estimation.friction import (PAPER_OBSERVER_MASS_KG, PAPER_OBSERVER_POLES_RAD_S,
+                                         VARIANTS, EstimatorConfig, estimate_offline, forgetting_for_memory,
+                                         forgetting_memory_s)
 from backend.types import EVENT_DTYPE, SAMPLE_DTYPE, EventKind, Phase
 
 MU0S = (6.63, 0.663)  # seed 000: Table 1 and its robustness test (mu / 10)
@@ -97,22 +100,165 @@ def error_rows(preset: str, variant: str, mu0: float, truth: np.ndarray, est: np
     return rows
 
 
-def evaluate_estimator(preset: str, runs: int, seed: int, seconds: float | None = None) -> tuple[list[dict], dict]:
+# -- seed 000 protocol options (all defaults = our protocol, bit for bit) -------------------------
+
+DISPLACEMENTS = ("encoder", "set-velocity")
+ESTIMATOR_RATES_HZ = (5000, 1000)
+OBSERVERS = ("ours", "paper-poles")
+PHASE_WINDOWS = ("truth", "paper")
+# Seed 000 Results: "the integer numbers b of each phase were set 1667 (x: 0.00 to 5.00 mm), 7300
+# (x: 5.00 to 26.9 mm), and 1034 (x: 26.9 to 30.0 mm)", x the set-velocity displacement.
+PAPER_WINDOWS_M = ((Phase.I, 0.0, 5.00e-3), (Phase.II, 5.00e-3, 26.9e-3), (Phase.III, 26.9e-3, 30.0e-3))
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class ProtocolOptions:
+    """How `evaluate estimator` feeds and scores the estimator (seed 000's protocol vs ours).
+
+    displacement: `encoder` (the 0.01 mm tip-depth encoder, ours) or `set-velocity` (seed 000:
+      "the displacement was calculated from the velocity value set for the motorised stage",
+      x = v_set * (t - t_contact), the stage positioned on the surface at the start).
+    estimator_rate_hz: 5000 (the loop) or 1000 (seed 000's sample counts: 1667 samples over
+      5 mm at 3 mm/s); 1000 takes every 5th sample, no anti-alias filter.
+    forgetting_memory_s: None = K = 0.8 per sample (today); else K = 1 - dt / S at the estimator dt.
+    observer: `ours` (Table 1's m = 2.18 g, triple pole -2000 rad/s, discrete Ackermann) or
+      `paper-poles` (m = 2.18 kg, our design at the printed triple pole -2000 rad/s: the exact
+      gain the printed L rounds; see friction.PAPER_OBSERVER_GAIN).
+    phase_windows: `truth` (ground-truth phases, ours) or `paper` (seed 000's x windows above).
+    """
+
+    displacement: str = "encoder"
+    estimator_rate_hz: int = 5000
+    forgetting_memory_s: float | None = None
+    observer: str = "ours"
+    phase_windows: str = "truth"
+
+    def validate(self) -> "ProtocolOptions":
+        for name, allowed in (("displacement", DISPLACEMENTS), ("estimator_rate_hz", ESTIMATOR_RATES_HZ),
+                              ("observer", OBSERVERS), ("phase_windows", PHASE_WINDOWS)):
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"protocol.{name}: must be one of {', '.join(map(str, allowed))}")
+        m = self.forgetting_memory_s
+        if m is not None and not (np.isfinite(m) and m > 0.0):
+            raise ConfigError("protocol.forgetting_memory_s: must be a finite number of seconds > 0")
+        return self
+
+    def is_default(self) -> bool:
+        return self == ProtocolOptions()
+
+
+def decimation(loop_dt_s: float, rate_hz: int) -> int:
+    """Samples of the loop per estimator sample (5 for 1 kHz from 5 kHz); the rates must divide."""
+    stride = int(round(1.0 / (rate_hz * loop_dt_s)))
+    if stride < 1 or abs(stride * loop_dt_s * rate_hz - 1.0) > 1e-9:
+        raise ConfigError(f"estimator rate {rate_hz} Hz does not divide the loop rate {1.0 / loop_dt_s:g} Hz")
+    return stride
+
+
+def contact_time_s(t_s: np.ndarray, op: OperatorConfig, surface_pos_m: float) -> float:
+    """When the stage brings the tip to the surface: first sample + (surface - start) / v (seed 000 starts on it)."""
+    if op.policy != "stage":
+        raise ConfigError("set-velocity displacement needs the motorised stage (operator.policy = stage)")
+    return float(t_s[0]) + max(surface_pos_m - op.start_pos_m, 0.0) / op.speed_mps
+
+
+def set_velocity_displacement(t_s: np.ndarray, t_contact_s: float, speed_mps: float, max_m: float) -> np.ndarray:
+    """x = v_set * (t - t_contact), 0 before contact, held at max_m once the commanded travel ends (m)."""
+    return speed_mps * np.clip(np.asarray(t_s, dtype=np.float64) - t_contact_s, 0.0, max_m / speed_mps)
+
+
+def paper_window_phases(x_set_m: np.ndarray, phase_true: np.ndarray) -> np.ndarray:
+    """Seed 000's scoring phases from the set-velocity displacement; -1 outside 0..30 mm or after the turn-back."""
+    out = np.full(x_set_m.shape[0], -1)
+    for ph, lo, hi in PAPER_WINDOWS_M:
+        m = (x_set_m >= lo) & ((x_set_m < hi) if ph != Phase.III else (x_set_m <= hi))
+        out[m] = int(ph)
+    out[(x_set_m <= 0.0) | (phase_true < 0)] = -1
+    return out
+
+
+def estimator_config(variant: str, mu0: float, opts: ProtocolOptions, dt_s: float) -> EstimatorConfig:
+    """The estimator for one variant / mu0 under `opts` at the estimator period dt_s (defaults: today's config)."""
+    kw: dict = {"variant": variant, "friction_coefficient": mu0}
+    if opts.forgetting_memory_s is not None:
+        kw["forgetting"] = forgetting_for_memory(opts.forgetting_memory_s, dt_s)
+    if opts.observer == "paper-poles":
+        kw["needle_mass_kg"] = PAPER_OBSERVER_MASS_KG
+        kw["observer_pole_rad_s"] = -PAPER_OBSERVER_POLES_RAD_S[0]
+    return EstimatorConfig(**kw).validate()
+
+
+class ProtocolInputs(typing.NamedTuple):
+    total: np.ndarray  # total force the estimator reads (N)
+    depth: np.ndarray  # displacement it reads (m)
+    phase: np.ndarray  # causal phase codes it reads
+    dt_s: float  # estimator period
+    index: np.ndarray  # loop-sample indices these came from (score truth on rows[index])
+    x_set_m: np.ndarray | None  # set-velocity displacement at those samples (stage runs), else None
+
+
+def protocol_inputs(rows: np.ndarray, total: np.ndarray, opts: ProtocolOptions, loop_dt_s: float,
+                    op: OperatorConfig, surface_pos_m: float) -> ProtocolInputs:
+    """Estimator inputs under `opts` from one simulated record (pure). Defaults: the arrays as recorded."""
+    opts.validate()
+    stride = decimation(loop_dt_s, opts.estimator_rate_hz)
+    idx = np.arange(0, len(rows), stride)
+    x_set = None
+    if op.policy == "stage":
+        t_c = contact_time_s(rows["t_s"], op, surface_pos_m)
+        x_max = op.start_pos_m + op.travel_m - surface_pos_m
+        x_set = set_velocity_displacement(rows["t_s"], t_c, op.speed_mps, x_max)
+    if opts.displacement == "set-velocity":
+        if x_set is None:
+            raise ConfigError("set-velocity displacement needs the motorised stage (operator.policy = stage)")
+        depth = x_set
+    else:
+        depth = rows["tip_depth_m"]
+    if stride == 1:
+        return ProtocolInputs(total, depth, rows["phase"], loop_dt_s, idx, x_set)
+    return ProtocolInputs(total[idx], depth[idx], rows["phase"][idx], stride * loop_dt_s, idx,
+                          None if x_set is None else x_set[idx])
+
+
+def scoring(rows: np.ndarray, inp: ProtocolInputs, opts: ProtocolOptions) -> tuple[np.ndarray, np.ndarray]:
+    """(true friction, scoring phase) at the estimator's samples."""
+    phase_true = true_phases(rows)[inp.index]
+    if opts.phase_windows == "paper":
+        if inp.x_set_m is None:
+            raise ConfigError("paper phase windows need the motorised stage (operator.policy = stage)")
+        phase_true = paper_window_phases(inp.x_set_m, phase_true)
+    return rows["true_friction_n"][inp.index], phase_true
+
+
+def protocol_json(opts: ProtocolOptions, loop_dt_s: float) -> dict:
+    """The options and what they resolve to (for the JSON output)."""
+    dt = decimation(loop_dt_s, opts.estimator_rate_hz) * loop_dt_s
+    cfg = estimator_config(VARIANTS[0], MU0S[0], opts, dt)
+    return {"displacement": opts.displacement, "estimator_rate_hz": opts.estimator_rate_hz,
+            "forgetting_memory_s": opts.forgetting_memory_s, "observer": opts.observer,
+            "phase_windows": opts.phase_windows, "estimator_dt_s": dt, "forgetting_per_sample": cfg.forgetting,
+            "forgetting_memory_s_effective": forgetting_memory_s(cfg.forgetting, dt),
+            "observer_mass_kg": cfg.needle_mass_kg, "observer_pole_rad_s": cfg.observer_pole_rad_s}
+
+
+def evaluate_estimator(preset: str, runs: int, seed: int, seconds: float | None = None,
+                       opts: ProtocolOptions | None = None) -> tuple[list[dict], dict]:
     """Rows pooled over `runs` seeds, and the first run's traces for the plot."""
+    opts = (opts or ProtocolOptions()).validate()
     pooled: dict[tuple[str, float], list[np.ndarray]] = {}
     first = None
     for i in range(runs):
         s = preset_settings(preset, seed + i)
         rows, _, total = simulate(s, seconds or default_seconds(s))
-        phase_true = true_phases(rows)
-        truth = rows["true_friction_n"]
+        inp = protocol_inputs(rows, total, opts, s.loop.dt_s, s.operator, s.tissue.surface_pos_m)
+        truth, phase_true = scoring(rows, inp, opts)
         for variant in VARIANTS:
             for mu0 in MU0S:
-                cfg = EstimatorConfig(variant=variant, friction_coefficient=mu0)
-                est = estimate_offline(cfg, s.loop.dt_s, total, rows["tip_depth_m"], rows["phase"])["friction_n"]
+                cfg = estimator_config(variant, mu0, opts, inp.dt_s)
+                est = estimate_offline(cfg, inp.dt_s, inp.total, inp.depth, inp.phase)["friction_n"]
                 pooled.setdefault((variant, mu0), []).append(np.stack([truth, est, phase_true]))
                 if i == 0 and mu0 == MU0S[0]:
-                    first = first or {"depth_m": rows["tip_depth_m"], "truth": truth, "phase": phase_true}
+                    first = first or {"depth_m": rows["tip_depth_m"][inp.index], "truth": truth, "phase": phase_true}
                     first[variant] = est
     out = []
     for (variant, mu0), parts in pooled.items():
@@ -160,11 +306,17 @@ def _plot_estimator(first: dict, path: str, preset: str) -> None:
 
 
 def cmd_estimator(args: argparse.Namespace) -> int:
-    rows, first = evaluate_estimator(args.preset, args.runs, args.seed, args.seconds)
+    opts = ProtocolOptions(displacement=args.displacement, estimator_rate_hz=args.estimator_rate_hz,
+                           forgetting_memory_s=args.forgetting_memory_s, observer=args.observer,
+                           phase_windows=args.phase_windows).validate()
+    rows, first = evaluate_estimator(args.preset, args.runs, args.seed, args.seconds, opts)
     _print_estimator_table(rows)
     print("(simulation, not tissue; seed 000 RMSE column is the paper's pork-rib result)")
+    proto = protocol_json(opts, preset_settings(args.preset, args.seed).loop.dt_s)
+    if not opts.is_default():
+        print("protocol: " + ", ".join(f"{k}={v}" for k, v in proto.items()))
     if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows, "runs": args.runs, "seed": args.seed,
+        Path(args.json).write_text(json.dumps({"rows": rows, "runs": args.runs, "seed": args.seed, "protocol": proto,
                                                 "note": "simulated plant; error = true - estimated friction"}, indent=2))
     if args.plot:
         _plot_estimator(first, args.plot, args.preset)
@@ -318,6 +470,17 @@ def register(sub) -> None:
     p.add_argument("--seconds", type=float, default=None, help="simulated time per run (default: the first advance)")
     p.add_argument("--json", default=None)
     p.add_argument("--plot", default=None)
+    p.add_argument("--displacement", choices=DISPLACEMENTS, default="encoder",
+                   help="estimator position input: tip-depth encoder, or seed 000's v_set * (t - t_contact)")
+    p.add_argument("--estimator-rate-hz", type=int, choices=ESTIMATOR_RATES_HZ, default=5000,
+                   help="1000: every 5th loop sample (no anti-alias filter), estimator at dt = 1 ms")
+    p.add_argument("--forgetting-memory-s", type=float, default=None,
+                   help="RLS memory in seconds, K = 1 - dt/S per sample (default: K = 0.8 per sample)")
+    p.add_argument("--observer", choices=OBSERVERS, default="ours",
+                   help="paper-poles: m = 2.18 kg (what seed 000's printed gain and poles imply), "
+                        "triple pole -2000 rad/s")
+    p.add_argument("--phase-windows", choices=PHASE_WINDOWS, default="truth",
+                   help="scoring phases: ground truth, or seed 000's x windows 0-5 / 5-26.9 / 26.9-30 mm")
     p.set_defaults(func=cmd_estimator)
     p = sub.add_parser("detector", help="puncture / membrane-contact recall, precision, latency on randomised phantoms")
     p.add_argument("--runs", type=int, default=200)

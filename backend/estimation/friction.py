@@ -29,7 +29,8 @@ import numpy as np
 
 from backend._jit import njit
 from backend.config import ConfigError
-from backend.estimation.observer import N_OBS_P, N_OBS_S, OBS_W, design, observer_reset, observer_step, pack_observer
+from backend.estimation.observer import (N_OBS_P, N_OBS_S, OBS_W, design, observer_reset,
+                                         observer_step, pack_observer)
 from backend.estimation.rls import N_RLS_P, N_RLS_S, pack_rls, rls_reset, rls_update
 from backend.types import Phase
 
@@ -73,6 +74,36 @@ class EstimatorConfig:
             req(math.isfinite(v) and v >= 0.0, f, "must be a finite number >= 0")
         req(0.0 < self.forgetting < 1.0, "forgetting", "must be in (0, 1)")
         return self
+
+
+# Seed 000 "Simulation conditions", as printed: observer gain L (continuous time, rows x, x', w) and
+# the observer poles it was designed for. Only m = 2.18 kg (not Table 1's 2.18e-3 kg) with
+# D = -1/m reproduces them (and the printed plant poles [-1.09, -89.3, 0]): the exact gain for a
+# triple pole at -2000 rad/s is [5909.6, 1.14659e7, -1.744e10], which the text prints truncated to
+# 3 figures. With the printed 3-figure gain the poles are -2443 and -1773 +- 348j rad/s. Running
+# the printed gain itself (exact ZOH of the continuous observer) is not offered yet: a first
+# attempt settled at the wrong disturbance (+1.49 N where -1.50 N is right) and was taken out;
+# `paper-poles` (m = 2.18 kg, our discrete design at the printed poles) is the paper's observer here.
+PAPER_OBSERVER_GAIN = (5.90e3, 1.14e7, -1.74e10)
+PAPER_OBSERVER_POLES_RAD_S = (-2.0e3, -2.0e3, -2.0e3)
+PAPER_OBSERVER_MASS_KG = 2.18
+
+
+def forgetting_for_memory(memory_s: float, dt_s: float) -> float:
+    """RLS forgetting K per sample for a memory of `memory_s` seconds at period dt_s: K = 1 - dt/S.
+
+    The memory is the weight sum of eq. (16)'s exponential window in seconds, dt * sum_n K^n =
+    dt / (1 - K) (the steady information is x^2 / (1 - K)); seed 000's K = 0.8 at 1 kHz is 5 ms.
+    The decay time constant -dt / ln K equals it to first order in dt/S only (S (1 - dt/(2S) - ...)).
+    """
+    if not (math.isfinite(memory_s) and memory_s > dt_s > 0.0):
+        raise ConfigError(f"forgetting memory must be a finite number of seconds > dt ({dt_s} s)")
+    return 1.0 - dt_s / memory_s
+
+
+def forgetting_memory_s(forgetting: float, dt_s: float) -> float:
+    """Inverse of `forgetting_for_memory`: memory dt / (1 - K) in seconds."""
+    return dt_s / (1.0 - forgetting)
 
 
 # Parameters (p[...]): the observer's N_OBS_P from EP_OBS, the RLS's N_RLS_P from EP_RLS, k0 (N/m),

@@ -17,6 +17,7 @@ import threading
 import numpy as np
 
 from backend.config import Settings
+from backend.plant.presets import with_first_membrane
 from backend.trials.persist import TrialStore
 from backend.trials.protocol import Condition
 from backend.trials.scoring import SOURCE_PHANTOM, TrialScore, score_trial
@@ -28,8 +29,9 @@ CAPTURE_COLUMNS = ("seq", "t_s", "pos_m", "vel_mps", "tip_depth_m", "tip_force_n
 
 
 def condition_settings(settings: Settings, cond: Condition) -> Settings:
-    """The settings a trial runs with: controller mode/alpha and the (first) membrane's depth
-    and thickness from the condition, everything else unchanged.
+    """The settings a trial runs with: controller mode/alpha from the condition, and the phantom
+    `with_first_membrane` builds for its membrane depth and thickness (the one meaning of a
+    condition's phantom: the live simulator's swap builds the same one), everything else unchanged.
 
     Mode and alpha reach the running loop through the existing control command. The membrane
     reaches it through the kernel's phantom command (CMD_PHANTOM): a plant that can swap its
@@ -39,10 +41,8 @@ def condition_settings(settings: Settings, cond: Condition) -> Settings:
     """
     ctrl = dataclasses.replace(settings.controller, mode=cond.feedback, alpha=cond.alpha)
     tissue = settings.tissue
-    mems = getattr(tissue, "membranes", ())
-    if mems:
-        first = dataclasses.replace(mems[0], depth_m=cond.membrane_depth_m, thickness_m=cond.membrane_thickness_m)
-        tissue = dataclasses.replace(tissue, membranes=(first, *mems[1:]))
+    if tissue.membranes:
+        tissue = with_first_membrane(tissue, cond.membrane_depth_m, cond.membrane_thickness_m)
     return dataclasses.replace(settings, controller=ctrl, tissue=tissue)
 
 

@@ -79,3 +79,21 @@ def test_true_phases_follow_friction_onset_and_the_first_advance():
     rows["true_friction_n"] = [0, 0, 0, 0.2, 0.0, 0.3, 0.3, 0.3, 0.3]  # a stuck shaft may read 0 again: still II
     A, I, II, III = int(Phase.AIR), int(Phase.I), int(Phase.II), int(Phase.III)
     assert true_phases(rows).tolist() == [A, I, I, II, II, II, III, III, -1]
+
+
+def test_estimator_cli_protocol_defaults_are_ours():
+    import argparse
+
+    from backend.estimation.cli_evaluate import ProtocolOptions, register
+
+    ap = argparse.ArgumentParser()
+    register(ap.add_subparsers())
+    a = ap.parse_args(["estimator"])
+    opts = ProtocolOptions(displacement=a.displacement, estimator_rate_hz=a.estimator_rate_hz,
+                           forgetting_memory_s=a.forgetting_memory_s, observer=a.observer,
+                           phase_windows=a.phase_windows)
+    assert opts == ProtocolOptions() and opts.is_default()
+    b = ap.parse_args(["estimator", "--displacement", "set-velocity", "--estimator-rate-hz", "1000",
+                       "--forgetting-memory-s", "0.005", "--observer", "paper-poles"])
+    assert (b.displacement, b.estimator_rate_hz, b.forgetting_memory_s, b.observer) == ("set-velocity", 1000, 0.005,
+                                                                                     "paper-poles")

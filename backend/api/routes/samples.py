@@ -6,7 +6,7 @@ from fastapi import APIRouter, Depends, HTTPException, Query, status
 
 from backend.api.auth import Role
 from backend.api.deps import Runtime, get_runtime, require
-from backend.api.schemas import SampleRange
+from backend.api.schemas import ErrorBody, SampleRange
 from backend.types import DISPLAY_CHANNELS
 
 router = APIRouter(prefix="/api", tags=["samples"])
@@ -14,7 +14,8 @@ router = APIRouter(prefix="/api", tags=["samples"])
 MAX_SAMPLES = 50_000  # 10 s at 5 kHz per request
 
 
-@router.get("/samples", response_model=SampleRange)
+@router.get("/samples", response_model=SampleRange,
+            responses={404: {"model": ErrorBody, "description": "the range has been overwritten in the ring"}})
 def samples(
     rt: Runtime = Depends(get_runtime),
     _: Role = Depends(require(Role.SUPERVISOR)),
