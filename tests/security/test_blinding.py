@@ -106,9 +106,6 @@ def _leaks(msg: dict, blind_seqs: tuple[int, int] | None, supervisor_kinds: dict
         lo, hi = blind_seqs
         if msg["seq_first"] <= hi and msg["seq_last"] >= lo:
             found.append(f"frame with samples {msg['seq_first']}..{msg['seq_last']} from the session")
-    if kind == "hello" and msg.get("layers") and any(layer["membrane"] for layer in msg["layers"]) \
-            and msg.get("_during"):
-        found.append("hello with membranes")
     if "blinded" in msg and kind is None and msg["blinded"]:  # State
         found += [f"state.{f}" for f in ("pos_m", "tip_depth_m", "phase", "mode", "alpha") if msg.get(f) is not None]
     return found

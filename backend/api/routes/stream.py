@@ -10,7 +10,7 @@ from backend.plant.base import capabilities_of
 from backend.api.schemas import PlantModel, HelloMsg, LayerModel
 from backend.api.auth import Role
 from backend.api.deps import bearer_token
-from backend.api.stream import StreamClient, role_view, sees_everything
+from backend.api.stream import StreamClient, sees_everything, viewer_events
 from backend.config import TissueConfig
 from backend.types import DISPLAY_CHANNELS
 
@@ -84,8 +84,7 @@ async def _serve_stream(ws: WebSocket, rt, role: Role, client: StreamClient) -> 
     )
     await ws.send_text(hello.model_dump_json())
     # Backfill recent events so a client that joins late sees the alarm state and last presses.
-    shown = (role_view(role, e) for e in list(rt.hub.recent_events))
-    for ev in [e for e in shown if e is not None][-BACKFILL_EVENTS:]:
+    for ev in viewer_events(role, rt.hub.recent_events)[-BACKFILL_EVENTS:]:
         await ws.send_text(ev.model_dump_json())
     trial_status = getattr(ws.app.state, "trial_status", None)
     if trial_status is not None:  # the current trial banner, role-filtered
